@@ -1,0 +1,3 @@
+"""Neural Graph Map mapping service."""
+
+__version__ = "0.1.0"

@@ -1,0 +1,3 @@
+from ngm_service.cli import main
+
+raise SystemExit(main())

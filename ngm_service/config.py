@@ -1,0 +1,158 @@
+"""The one settings root: composes every package's config, read from profile, YAML and env.
+
+Precedence (highest first): explicit overrides, ``NGM_*`` environment variables (nested with
+``__``, e.g. ``NGM_TRAINING__FIELDS_PER_STEP=8``), the user's YAML file, the profile's YAML
+file (``ngm_service/profiles/<name>.yaml``), the defaults next to each package.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any, Literal
+
+import yaml
+from pydantic import Field, ValidationError
+from pydantic_settings import BaseSettings, PydanticBaseSettingsSource, SettingsConfigDict
+
+from ngm_service.engine.config import EngineConfig
+from ngm_service.map.config import MapConfig
+from ngm_service.queries.config import QueryConfig
+from ngm_service.storage.config import StorageConfig
+from ngm_service.training.config import TrainingConfig
+from ngm_service.transport.config import TransportConfig
+
+PROFILE_DIR = Path(__file__).parent / "profiles"
+DEFAULT_PROFILE = "cpu"
+
+
+class SettingsError(ValueError):
+    """Invalid settings: names every offending field and why."""
+
+
+class NgmSettings(BaseSettings):
+    """Effective settings of one service instance."""
+
+    model_config = SettingsConfigDict(
+        env_prefix="NGM_",
+        env_nested_delimiter="__",
+        extra="forbid",
+        frozen=True,
+        use_attribute_docstrings=True,
+    )
+
+    profile: str = DEFAULT_PROFILE
+    """Name of the profile the settings started from."""
+    device: Literal["auto", "cpu", "cuda"] = "auto"
+    """Compute device: auto takes CUDA when usable, else CPU."""
+    seed: int = 0
+    """Global random seed."""
+    log_level: Literal["DEBUG", "INFO", "WARNING", "ERROR"] = "INFO"
+    """Logging level of the service."""
+    torch_threads: int | None = Field(None, ge=1)
+    """Intra-op threads of torch on CPU (None = torch's default)."""
+    map: MapConfig = MapConfig()
+    training: TrainingConfig = TrainingConfig()
+    queries: QueryConfig = QueryConfig()
+    storage: StorageConfig = StorageConfig()
+    engine: EngineConfig = EngineConfig()
+    transport: TransportConfig = TransportConfig()
+
+    @classmethod
+    def settings_customise_sources(
+        cls,
+        settings_cls: type[BaseSettings],
+        init_settings: PydanticBaseSettingsSource,
+        env_settings: PydanticBaseSettingsSource,
+        dotenv_settings: PydanticBaseSettingsSource,
+        file_secret_settings: PydanticBaseSettingsSource,
+    ) -> tuple[PydanticBaseSettingsSource, ...]:
+        # Files are merged into init kwargs by load_settings; env must still win over them,
+        # so env comes first and the file-derived values arrive through _FileSource.
+        return (init_settings, env_settings, _FileSource(settings_cls))
+
+
+class _FileSource(PydanticBaseSettingsSource):
+    """Profile + user YAML, merged; set by load_settings for the duration of one load."""
+
+    data: dict[str, Any] = {}
+
+    def get_field_value(self, field: Any, field_name: str) -> tuple[Any, str, bool]:
+        return self.data.get(field_name), field_name, False
+
+    def __call__(self) -> dict[str, Any]:
+        return dict(_FileSource.data)
+
+
+def available_profiles() -> list[str]:
+    """Names of the profile files shipped with the service."""
+    return sorted(p.stem for p in PROFILE_DIR.glob("*.yaml"))
+
+
+def _read_yaml(path: Path) -> dict[str, Any]:
+    try:
+        data = yaml.safe_load(path.read_text()) or {}
+    except (OSError, yaml.YAMLError) as exc:
+        raise SettingsError(f"cannot read settings file {path}: {exc}") from None
+    if not isinstance(data, dict):
+        raise SettingsError(f"settings file {path} must hold a mapping, got {type(data).__name__}")
+    return data
+
+
+def _deep_merge(base: dict[str, Any], top: dict[str, Any]) -> dict[str, Any]:
+    out = dict(base)
+    for key, value in top.items():
+        if isinstance(value, dict) and isinstance(out.get(key), dict):
+            out[key] = _deep_merge(out[key], value)
+        else:
+            out[key] = value
+    return out
+
+
+def load_settings(
+    profile: str | None = None,
+    config_file: str | Path | None = None,
+    **overrides: Any,
+) -> NgmSettings:
+    """Build the effective settings.
+
+    Args:
+        profile: Profile name (``cpu``, ``paper``, ...); None uses ``NGM_PROFILE`` or ``cpu``.
+        config_file: Optional YAML file whose values override the profile's.
+        **overrides: Top-level values (nested dicts allowed) that override everything.
+
+    Returns:
+        The validated settings.
+
+    Raises:
+        SettingsError: Unknown profile, unreadable file or invalid values (each field named).
+    """
+    import os
+
+    name = profile or os.environ.get("NGM_PROFILE") or DEFAULT_PROFILE
+    path = PROFILE_DIR / f"{name}.yaml"
+    if not path.is_file():
+        raise SettingsError(f"unknown profile {name!r}; available: {available_profiles()}")
+    data = _read_yaml(path)
+    if config_file is not None:
+        data = _deep_merge(data, _read_yaml(Path(config_file)))
+    data["profile"] = name
+    _FileSource.data = data
+    try:
+        return NgmSettings(**overrides)
+    except ValidationError as exc:
+        raise SettingsError(_describe(exc)) from None
+    finally:
+        _FileSource.data = {}
+
+
+def _describe(exc: ValidationError) -> str:
+    lines = [
+        f"{'.'.join(str(p) for p in err['loc'])}: {err['msg']} (got {err.get('input')!r})"
+        for err in exc.errors()
+    ]
+    return "invalid settings:\n  " + "\n  ".join(lines)
+
+
+def settings_as_yaml(settings: NgmSettings) -> str:
+    """The settings as YAML text (for ``ngm-service dump-config``)."""
+    return yaml.safe_dump(settings.model_dump(mode="json"), sort_keys=False)

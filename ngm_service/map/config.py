@@ -1,0 +1,55 @@
+"""Settings of the field bank, the encodings and the anchoring rules (defaults = the paper)."""
+
+from __future__ import annotations
+
+from typing import Literal
+
+from pydantic import BaseModel, ConfigDict, Field
+
+
+class EncodingConfig(BaseModel):
+    """Multi-resolution hash encoding shared by every field."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid", use_attribute_docstrings=True)
+
+    kind: Literal["permutohedral", "hashgrid"] = "permutohedral"
+    """Encoding type: the paper's permutohedral lattice or a voxel hash grid."""
+    levels: int = Field(16, ge=1, le=32)
+    """Number of resolution levels."""
+    features_per_level: int = Field(2, ge=1, le=8)
+    """Features per level (the paper's code uses 2)."""
+    log2_table_size: int = Field(12, ge=6, le=22)
+    """log2 of the hash-table entries per level (T = 2^12 in the paper)."""
+    coarsest_scale: float = Field(1.0, gt=0)
+    """Lattice scale of the coarsest level, in units of the field cube (2 r)."""
+    finest_scale: float = Field(1e-4, gt=0)
+    """Lattice scale of the finest level, in units of the field cube (2 r)."""
+    init_scale: float = Field(1e-5, ge=0)
+    """Standard deviation of the initial table values."""
+    compile: Literal["auto", "on", "off"] = "auto"
+    """torch.compile of the index maths: auto tries it and falls back to eager on failure."""
+
+
+class MapConfig(BaseModel):
+    """The neural graph map: field geometry, MLP and anchoring."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid", use_attribute_docstrings=True)
+
+    field_radius_m: float = Field(1.0, gt=0)
+    """Radius r of every field's sphere, metres."""
+    truncation_m: float = Field(0.1, gt=0)
+    """Truncation distance tau, metres (0.1 synthetic, 0.2 real); the network's s is SDF / tau."""
+    geometry_factor: float = Field(20.0, gt=0)
+    """eta of the occupancy o = 4 sigmoid(eta s) sigmoid(-eta s)."""
+    hidden_dim: int = Field(32, ge=4, le=256)
+    """Width of the hidden layer of each field's MLP."""
+    encoding: EncodingConfig = EncodingConfig()
+    """Hash encoding of each field."""
+    parent_rule: Literal["closest", "creator"] = "closest"
+    """Anchor of a field: the closest observing keyframe (paper) or the creating one (code)."""
+    initial_capacity: int = Field(32, ge=1)
+    """Preallocated field slots; grows by doubling."""
+    min_depth_m: float = Field(0.05, ge=0)
+    """Depth below this is treated as missing."""
+    max_depth_m: float = Field(10.0, gt=0)
+    """Depth above this is treated as missing."""

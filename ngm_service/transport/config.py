@@ -1,0 +1,30 @@
+"""Settings of the Zenoh transport."""
+
+from __future__ import annotations
+
+from typing import Literal
+
+from pydantic import BaseModel, ConfigDict, Field
+
+
+class TransportConfig(BaseModel):
+    """Zenoh session, key space and request limits."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid", use_attribute_docstrings=True)
+
+    map_id: str = Field("default", pattern=r"^[a-z0-9_-]{1,64}$")
+    """Map id: keys live under ngm/<map_id>/."""
+    mode: Literal["router", "client", "peer"] = "router"
+    """router: open an embedded router; client: join a router given by connect."""
+    listen: list[str] = ["tcp/127.0.0.1:7447"]
+    """Listen endpoints of the embedded router (loopback only unless configured)."""
+    connect: list[str] = []
+    """Router endpoints to join (client mode)."""
+    multicast_scouting: bool = False
+    """Multicast scouting (off: hermetic by default)."""
+    max_query_points: int = Field(4_000_000, ge=1)
+    """Largest SDF query accepted, points."""
+    receive_threads: int = Field(2, ge=1, le=16)
+    """Threads that decode and validate requests per endpoint group."""
+    channel_size: int = Field(64, ge=1)
+    """Bound of every FifoChannel handler."""
