@@ -1,0 +1,158 @@
+"""Ingest messages from a SLAM front-end: keyframes, pose-graph updates and tracking frames."""
+
+from __future__ import annotations
+
+from typing import Annotated, Any, Literal
+
+import numpy as np
+from pydantic import Field, model_validator
+
+from ._base import FiniteFloat, NonNegInt, WireMessage, WireModel, field_error
+from .arrays import ArraySpec, NDArrayMsg
+from .camera import IntrinsicsMsg
+from .pose import Pose4x4
+
+__all__ = [
+    "MAX_GRAPH_EDGES",
+    "MAX_GRAPH_POSES",
+    "MAX_IMAGE_SIDE",
+    "FrameMsg",
+    "GraphEdgeMsg",
+    "GraphUpdateMsg",
+    "KeyframeMsg",
+    "KeyframePose",
+]
+
+MAX_IMAGE_SIDE = 4096
+"""Largest keyframe width or height, pixels."""
+
+MAX_GRAPH_POSES = 100_000
+"""Most poses (and most removed ids) in one graph update."""
+
+MAX_GRAPH_EDGES = 200_000
+"""Most edges in one graph update."""
+
+RGBImage = Annotated[NDArrayMsg, ArraySpec(dtypes=("|u1",), shape=("H", "W", 3))]
+DepthImage = Annotated[
+    NDArrayMsg, ArraySpec(dtypes=("<f4", "<u2"), shape=("H", "W"), finite=True, min_value=0.0)
+]
+
+
+class KeyframeMsg(WireMessage):
+    """An RGB-D keyframe with its current pose estimate; acknowledged, idempotent by id."""
+
+    keyframe_id: NonNegInt
+    """Front-end keyframe id; resending the same id is a no-op (``Ack.duplicate``)."""
+
+    timestamp_s: FiniteFloat
+    """Capture time, seconds (front-end clock)."""
+
+    T_W_C: Pose4x4
+    """Camera-to-world pose of the keyframe."""
+
+    intrinsics: IntrinsicsMsg
+    """Camera intrinsics; ``width``/``height`` must match the images."""
+
+    rgb: RGBImage
+    """Colour image, uint8 RGB, shape ``[H, W, 3]``."""
+
+    depth: DepthImage
+    """Z-depth, ``[H, W]``: float32 metres, or uint16 in ``depth_scale`` units; 0 = missing."""
+
+    depth_scale: Annotated[float, Field(gt=0.0, allow_inf_nan=False)] | None = None
+    """Depth units per metre (1000, 5000, 6553.5, ...); required iff ``depth`` is uint16."""
+
+    @model_validator(mode="after")
+    def _check_images(self) -> KeyframeMsg:
+        H, W = self.rgb.shape[0], self.rgb.shape[1]
+        if H > MAX_IMAGE_SIDE or W > MAX_IMAGE_SIDE:
+            raise field_error("rgb", f"image {W}x{H} exceeds {MAX_IMAGE_SIDE}x{MAX_IMAGE_SIDE}")
+        K = self.intrinsics
+        if (K.height, K.width) != (H, W):
+            raise field_error(
+                "rgb", f"image is {W}x{H} but intrinsics say {K.width}x{K.height} (W x H)"
+            )
+        if tuple(self.depth.shape) != (H, W):
+            raise field_error("depth", f"shape {tuple(self.depth.shape)} != rgb size {(H, W)}")
+        if self.depth.dtype == "<u2" and self.depth_scale is None:
+            raise field_error("depth_scale", "required when depth is uint16")
+        if self.depth.dtype == "<f4" and self.depth_scale is not None:
+            raise field_error("depth_scale", "must be null when depth is float32 metres")
+        return self
+
+    def depth_m(self) -> np.ndarray[Any, Any]:
+        """Depth in metres as float32 ``[H, W]`` (0 = missing).
+
+        Returns:
+            For float32 depth a read-only view of the payload; for uint16 a new array.
+        """
+        depth = self.depth.to_numpy()
+        if self.depth_scale is None:
+            return depth
+        return depth.astype(np.float32) / np.float32(self.depth_scale)
+
+
+class KeyframePose(WireModel):
+    """The optimised pose of one keyframe."""
+
+    keyframe_id: NonNegInt
+    """Keyframe id, as sent in ``KeyframeMsg``."""
+
+    T_W_C: Pose4x4
+    """New camera-to-world pose."""
+
+
+class GraphEdgeMsg(WireModel):
+    """A pose-graph edge between two keyframes (informational)."""
+
+    from_id: NonNegInt
+    """Keyframe id of one end."""
+
+    to_id: NonNegInt
+    """Keyframe id of the other end."""
+
+    kind: Literal["odometry", "loop", "covisibility"] = "odometry"
+    """What the edge came from."""
+
+
+class GraphUpdateMsg(WireMessage):
+    """A pose-graph update (e.g. after a loop closure); acknowledged, deduplicated by ``seq``."""
+
+    seq: NonNegInt
+    """Monotonic update number; an older or repeated ``seq`` is not applied twice."""
+
+    poses: list[KeyframePose] = Field(max_length=MAX_GRAPH_POSES)
+    """New poses; keyframe ids are unique."""
+
+    removed: list[NonNegInt] = Field(default=[], max_length=MAX_GRAPH_POSES)
+    """Ids of keyframes dropped from the graph; unique and not in ``poses``."""
+
+    edges: list[GraphEdgeMsg] = Field(default=[], max_length=MAX_GRAPH_EDGES)
+    """Optional edges of the graph."""
+
+    @model_validator(mode="after")
+    def _check_ids(self) -> GraphUpdateMsg:
+        seen: set[int] = set()
+        for pose in self.poses:
+            if pose.keyframe_id in seen:
+                raise field_error("poses", f"duplicate keyframe_id {pose.keyframe_id}")
+            seen.add(pose.keyframe_id)
+        if len(set(self.removed)) != len(self.removed):
+            raise field_error("removed", "duplicate keyframe ids")
+        both = seen.intersection(self.removed)
+        if both:
+            raise field_error("removed", f"ids also in poses: {sorted(both)[:10]}")
+        return self
+
+
+class FrameMsg(WireMessage):
+    """The tracking pose of the current frame (best-effort put, for viewers)."""
+
+    frame_index: NonNegInt
+    """Front-end frame counter."""
+
+    timestamp_s: FiniteFloat
+    """Capture time, seconds (front-end clock)."""
+
+    T_W_C: Pose4x4
+    """Camera-to-world pose of the frame."""
