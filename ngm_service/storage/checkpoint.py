@@ -1,0 +1,253 @@
+"""Atomic, checksummed, versioned checkpoints of the map's state (format: docs/storage.md).
+
+A checkpoint file is ``NGM-CKPT v1\\n``, a u32 length, JSON metadata (with the SHA-256 of the
+payload), then the payload: ``torch.save`` of the state dict. It is written to a temp file in
+the same folder, fsynced, renamed over its final name and the folder fsynced, so a crash
+leaves either the old set of checkpoints or the new one, never a half-written file under a
+checkpoint's name. torch is imported inside the functions that need it, so this package stays
+importable without torch (the settings import it).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import io
+import json
+import logging
+import os
+import re
+import struct
+import time
+from collections.abc import Mapping
+from dataclasses import dataclass
+from pathlib import Path, PurePath
+from typing import Any
+
+from ngm_service.core.errors import NgmServiceError
+from ngm_service.storage.wal import Position, fsync_dir
+
+_log = logging.getLogger(__name__)
+
+CHECKPOINT_MAGIC = b"NGM-CKPT v1\n"
+FORMAT_VERSION = 1
+_U32 = struct.Struct("<I")
+_MAX_META_BYTES = 1 << 20
+_NAME = re.compile(r"^ckpt-(\d{6,})\.ngmc$")
+_TEMP_GLOB = ".ckpt-*.tmp"
+
+
+class CheckpointError(NgmServiceError):
+    """A checkpoint file is not a valid, complete checkpoint."""
+
+
+@dataclass(frozen=True)
+class CheckpointMeta:
+    """What a checkpoint's header says about it.
+
+    Attributes:
+        path: The file.
+        sequence: Number of the checkpoint in this folder (increasing).
+        schema_version: Version of the state dict's layout, chosen by its producer.
+        config_hash: `config_hash` of the settings the map was built with.
+        wal_position: Log position it covers up to (records before it are in the state).
+        created_unix_s: Wall-clock time of writing.
+        payload_bytes: Length of the torch.save payload.
+        payload_sha256: Hex SHA-256 of the payload.
+    """
+
+    path: Path
+    sequence: int
+    schema_version: int
+    config_hash: str
+    wal_position: Position | None
+    created_unix_s: float
+    payload_bytes: int
+    payload_sha256: str
+
+
+def config_hash(settings: Mapping[str, Any]) -> str:
+    """Stable SHA-256 (hex) of settings as canonical JSON (sorted keys, no whitespace).
+
+    Paths become POSIX strings; anything else not JSON-native raises TypeError (pass
+    ``model.model_dump(mode="json")`` for pydantic settings).
+    """
+    text = json.dumps(
+        settings, sort_keys=True, separators=(",", ":"), allow_nan=False, default=_json_default
+    )
+    return hashlib.sha256(text.encode()).hexdigest()
+
+
+def save_checkpoint(
+    directory: Path | str,
+    state: Mapping[str, Any],
+    *,
+    wal_position: Position | None,
+    config_hash: str,
+    schema_version: int,
+    keep: int = 3,
+) -> Path:
+    """Write ``state`` atomically as the newest checkpoint; keep the newest ``keep`` files.
+
+    Args:
+        directory: Checkpoint folder; created if missing.
+        state: Tensors, containers and primitives (what ``torch.load(weights_only=True)``
+            accepts).
+        wal_position: `WriteAheadLog.position()` taken with no append since ``state`` was
+            captured.
+        config_hash: `config_hash` of the settings that shaped the state.
+        schema_version: Layout version of ``state``.
+        keep: Checkpoints to keep (older ones are deleted after the new one is in place).
+
+    Returns:
+        The checkpoint's path.
+    """
+    import torch
+
+    folder = Path(directory)
+    folder.mkdir(parents=True, exist_ok=True)
+    for stale in folder.glob(_TEMP_GLOB):  # left by a crash mid-save; never a checkpoint
+        stale.unlink()
+    buffer = io.BytesIO()
+    torch.save(dict(state), buffer)
+    payload = buffer.getbuffer()
+    sequence = max(_sequences(folder), default=0) + 1
+    meta = {
+        "format_version": FORMAT_VERSION,
+        "sequence": sequence,
+        "schema_version": int(schema_version),
+        "config_hash": config_hash,
+        "wal_position": wal_position.to_json() if wal_position is not None else None,
+        "created_unix_s": time.time(),
+        "payload_bytes": len(payload),
+        "payload_sha256": hashlib.sha256(payload).hexdigest(),
+    }
+    head = json.dumps(meta, sort_keys=True).encode()
+    final, temp = folder / f"ckpt-{sequence:06d}.ngmc", folder / f".ckpt-{sequence:06d}.tmp"
+    with open(temp, "wb") as file:
+        file.write(CHECKPOINT_MAGIC + _U32.pack(len(head)) + head)
+        file.write(payload)
+        file.flush()
+        os.fsync(file.fileno())
+    os.replace(temp, final)
+    fsync_dir(folder)
+    _prune(folder, keep)
+    return final
+
+
+def load_latest_checkpoint(
+    directory: Path | str, *, map_location: str = "cpu", warnings: list[str] | None = None
+) -> tuple[dict[str, Any], CheckpointMeta] | None:
+    """The newest checkpoint that verifies and loads, or None; never raises for bad files.
+
+    Invalid, truncated or partial files are skipped with a logged warning (also appended to
+    ``warnings`` when given) and the next older one is tried.
+    """
+    for path in reversed(_checkpoint_paths(Path(directory))):
+        try:
+            return read_checkpoint(path, map_location=map_location)
+        except CheckpointError as exc:
+            message = f"skipped checkpoint {path.name}: {exc}"
+            _log.warning(message)
+            if warnings is not None:
+                warnings.append(message)
+    return None
+
+
+def read_checkpoint(
+    path: Path | str, *, map_location: str = "cpu"
+) -> tuple[dict[str, Any], CheckpointMeta]:
+    """Verify and load one checkpoint file.
+
+    Raises:
+        CheckpointError: Not a complete, valid checkpoint of a format this version reads.
+    """
+    import torch
+
+    meta, payload = _read_verified(Path(path))
+    try:
+        state = torch.load(io.BytesIO(payload), map_location=map_location, weights_only=True)
+    except Exception as exc:  # torch raises many types for a bad pickle; all mean invalid
+        raise CheckpointError(f"payload does not load: {exc}") from exc
+    return state, meta
+
+
+def list_checkpoints(directory: Path | str) -> list[CheckpointMeta]:
+    """Metadata of the checkpoints that verify (checksum, not unpickling), oldest first."""
+    metas = []
+    for path in _checkpoint_paths(Path(directory)):
+        try:
+            metas.append(_read_verified(path)[0])
+        except CheckpointError:
+            continue
+    return metas
+
+
+def oldest_retained_position(directory: Path | str) -> Position | None:
+    """Smallest log position of the verifying checkpoints: the log before it is not needed
+    by any of them (the most `WriteAheadLog.compact` may remove); None if none has one."""
+    positions = [m.wal_position for m in list_checkpoints(directory) if m.wal_position]
+    return min(positions, default=None)
+
+
+def _read_verified(path: Path) -> tuple[CheckpointMeta, memoryview]:
+    try:
+        data = path.read_bytes()
+    except OSError as exc:
+        raise CheckpointError(f"unreadable: {exc}") from exc
+    if not data.startswith(CHECKPOINT_MAGIC):
+        raise CheckpointError("not an NGM-CKPT v1 file")
+    start = len(CHECKPOINT_MAGIC) + _U32.size
+    if len(data) < start or _U32.unpack_from(data, len(CHECKPOINT_MAGIC))[0] > _MAX_META_BYTES:
+        raise CheckpointError("truncated or garbled header")
+    head_end = start + _U32.unpack_from(data, len(CHECKPOINT_MAGIC))[0]
+    try:
+        raw = json.loads(data[start:head_end])
+        meta = _meta_from_json(path, raw)
+    except (ValueError, KeyError, TypeError) as exc:
+        raise CheckpointError(f"bad metadata: {exc}") from exc
+    payload = memoryview(data)[head_end:]  # no copy of a possibly large payload
+    if len(payload) != meta.payload_bytes:
+        raise CheckpointError(f"payload is {len(payload)} bytes, header says {meta.payload_bytes}")
+    if hashlib.sha256(payload).hexdigest() != meta.payload_sha256:
+        raise CheckpointError("payload checksum mismatch")
+    return meta, payload
+
+
+def _meta_from_json(path: Path, raw: dict[str, Any]) -> CheckpointMeta:
+    if raw["format_version"] > FORMAT_VERSION:
+        raise ValueError(f"format v{raw['format_version']} is newer than this reader")
+    position = raw["wal_position"]
+    return CheckpointMeta(
+        path=path,
+        sequence=int(raw["sequence"]),
+        schema_version=int(raw["schema_version"]),
+        config_hash=str(raw["config_hash"]),
+        wal_position=Position.from_json(position) if position is not None else None,
+        created_unix_s=float(raw["created_unix_s"]),
+        payload_bytes=int(raw["payload_bytes"]),
+        payload_sha256=str(raw["payload_sha256"]),
+    )
+
+
+def _checkpoint_paths(folder: Path) -> list[Path]:
+    """Checkpoint files by sequence, oldest first (temp files never match)."""
+    if not folder.is_dir():
+        return []
+    return [folder / f"ckpt-{s:06d}.ngmc" for s in sorted(_sequences(folder))]
+
+
+def _sequences(folder: Path) -> list[int]:
+    return [int(m.group(1)) for p in folder.iterdir() if (m := _NAME.match(p.name))]
+
+
+def _prune(folder: Path, keep: int) -> None:
+    paths = _checkpoint_paths(folder)
+    for path in paths[: max(len(paths) - max(keep, 1), 0)]:
+        path.unlink()
+    fsync_dir(folder)
+
+
+def _json_default(value: object) -> object:
+    if isinstance(value, PurePath):
+        return value.as_posix()
+    raise TypeError(f"{type(value).__name__} is not JSON-serialisable settings")
