@@ -28,6 +28,12 @@ class EncodingConfig(BaseModel):
     """Standard deviation of the initial table values."""
     compile: Literal["auto", "on", "off"] = "auto"
     """torch.compile of the index maths: auto tries it and falls back to eager on failure."""
+    hash_min_resolution: int = Field(16, ge=1)
+    """Voxel hash grid only: cells per field-cube edge at the coarsest level."""
+    hash_max_resolution: int = Field(2048, ge=1)
+    """Voxel hash grid only: cells per field-cube edge at the finest level."""
+    channel_threads: bool = True
+    """CPU only: gather/scatter each feature channel in its own Python thread."""
 
 
 class MapConfig(BaseModel):

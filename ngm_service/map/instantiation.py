@@ -1,0 +1,98 @@
+"""Grid-based field instantiation at a new keyframe (paper §3.2).
+
+Points farther than r from every field centre are uncovered; on a grid of cell size
+g = 2r/sqrt(3) (the cube inscribed in a field's sphere), randomly shifted per keyframe, one field
+is created at the centre ``(idx + 0.5) g - shift`` of every cell that holds uncovered points and no
+field centre. (The research code's centre ``(idx - shift + 0.5) g`` is off by ``shift (g - 1)``.)
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from ngm_service.map.anchoring import Anchors
+from ngm_service.map.field_bank import FieldBank
+
+
+def uncovered_mask(points_W: np.ndarray, centers_W: np.ndarray, radius_m: float) -> np.ndarray:
+    """``[P]`` bool: no centre lies within ``radius_m`` of the point."""
+    if centers_W.shape[0] == 0:
+        return np.ones(points_W.shape[0], bool)
+    from scipy.spatial import cKDTree
+
+    dist, _ = cKDTree(centers_W).query(points_W, k=1, distance_upper_bound=radius_m)
+    return ~(dist <= radius_m)
+
+
+def grid_cells(points_W: np.ndarray, cell_m: float, shift_m: np.ndarray) -> np.ndarray:
+    """``[P, 3]`` int64 indices of the shifted grid cells holding the points."""
+    return np.floor((points_W + shift_m) / cell_m).astype(np.int64)
+
+
+def new_field_centers(
+    points_W: np.ndarray, centers_W: np.ndarray, radius_m: float, shift_m: np.ndarray
+) -> np.ndarray:
+    """Centres of the fields to create for ``points_W`` given existing ``centers_W``.
+
+    Args:
+        points_W: ``[P, 3]`` back-projected points of the keyframe.
+        centers_W: ``[F, 3]`` centres of the existing fields.
+        radius_m: Field radius r.
+        shift_m: ``[3]`` grid shift in ``[0, g)``.
+
+    Returns:
+        ``[n, 3]`` float64 centres, one per uncovered cell without a field centre.
+    """
+    g = 2.0 * radius_m / math.sqrt(3.0)
+    unc = points_W[uncovered_mask(points_W, centers_W, radius_m)]
+    if unc.shape[0] == 0:
+        return np.zeros((0, 3))
+    cells = np.unique(grid_cells(unc, g, shift_m), axis=0)
+    if centers_W.shape[0]:
+        occupied = np.unique(grid_cells(centers_W, g, shift_m), axis=0)
+        keep = ~_rows_in(cells, occupied)
+        cells = cells[keep]
+    return (cells + 0.5) * g - shift_m
+
+
+def _rows_in(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """``[len(a)]`` bool: row of ``a`` occurs in ``b`` (int64 rows of 3)."""
+    dt = np.dtype((np.void, a.dtype.itemsize * 3))
+    return np.isin(np.ascontiguousarray(a).view(dt).ravel(), np.ascontiguousarray(b).view(dt))
+
+
+def instantiate_fields(
+    bank: FieldBank,
+    anchors: Anchors,
+    keyframe_id: int,
+    points_W: Tensor | np.ndarray,
+    rng: np.random.Generator,
+) -> Tensor:
+    """Create the fields a new keyframe needs and anchor them to it.
+
+    Args:
+        bank: Field bank to add to.
+        anchors: Anchoring (the keyframe must be registered with ``anchors.add_keyframe``).
+        keyframe_id: The new keyframe (parent of the new fields).
+        points_W: ``[P, 3]`` world points back-projected from its valid depth.
+        rng: Draws the grid shift.
+
+    Returns:
+        ``[n]`` long ids of the new fields.
+    """
+    p = torch.as_tensor(points_W).detach().cpu().double().numpy().reshape(-1, 3)
+    p = p[np.isfinite(p).all(axis=1)]
+    radius = bank.radius_m
+    shift = rng.uniform(0.0, 2.0 * radius / math.sqrt(3.0), size=3)
+    ids_alive = bank.alive_ids()
+    centers = bank.centers_W()[ids_alive].cpu().double().numpy()
+    new_c = new_field_centers(p, centers, radius, shift)
+    if new_c.shape[0] == 0:
+        return torch.zeros(0, dtype=torch.long, device=bank.device)
+    ids = bank.add_fields(torch.from_numpy(new_c).float(), [int(keyframe_id)] * new_c.shape[0])
+    anchors.attach(ids)
+    return ids

@@ -1,0 +1,200 @@
+"""One multi-view training step over a subset of fields (paper §3.3 + supplementary)."""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from ngm_service.core.geometry import pixel_rays_C, sphere_directions
+from ngm_service.core.protocols import KeyframeSource
+from ngm_service.core.types import Intrinsics, StepReport
+from ngm_service.map.config import MapConfig
+from ngm_service.map.field_bank import FieldBank
+from ngm_service.training.config import TrainingConfig
+from ngm_service.training.losses import tsdf_losses
+from ngm_service.training.optim import MaskedAdam, leaf_params
+from ngm_service.training.sampling import (
+    RayBatch,
+    choose_fields,
+    sample_fields,
+    sample_rays,
+    visible_fields,
+)
+
+LOSS_NAMES = ("color", "depth", "freespace", "tsdf", "total")
+
+
+class Trainer:
+    """Samples fields, rays and points, renders, and updates the sampled fields' rows.
+
+    Args:
+        bank: The field bank (also holds the Adam moments and per-field step counts).
+        map_cfg: Map settings (tau, eta, depth range).
+        cfg: Training settings.
+        device: Where sampling runs; defaults to the bank's device.
+    """
+
+    def __init__(
+        self,
+        bank: FieldBank,
+        map_cfg: MapConfig,
+        cfg: TrainingConfig,
+        device: torch.device | str | None = None,
+    ) -> None:
+        self.bank = bank
+        self.map_cfg = map_cfg
+        self.cfg = cfg
+        self.device = torch.device(device) if device is not None else bank.device
+        self.generator = torch.Generator(device=self.device).manual_seed(cfg.seed)
+        self.optimizer = MaskedAdam(
+            cfg.learning_rate, tuple(cfg.adam_betas), cfg.adam_eps, cfg.weight_decay
+        )
+        self.steps = 0
+        self.last_batch: RayBatch | None = None
+
+    @property
+    def points_per_step(self) -> int:
+        """Sample points of a full step (fixed by the configuration)."""
+        c = self.cfg
+        return c.fields_per_step * c.rays_per_field * (c.uniform_samples + c.depth_samples)
+
+    def sample(self, source: KeyframeSource, observed_field_ids: Tensor | None = None):
+        """Fields and rays of the next step, or None when nothing can be trained."""
+        alive = self.bank.alive_ids()
+        if alive.numel() == 0 or len(source) == 0:
+            return None
+        c = self.cfg
+        depth_range = (self.map_cfg.min_depth_m, self.map_cfg.max_depth_m)
+        gen_cpu = self.generator if self.device.type == "cpu" else None
+        dirs = sphere_directions(c.visibility_points, gen_cpu).to(self.device)
+        # Twice the candidates, so that fields no keyframe sees are replaced by visible ones.
+        cand, n_obs, k_obs = sample_fields(
+            alive, observed_field_ids, c.fields_per_step, c.observed_fraction, self.generator, 2
+        )
+        vis = visible_fields(
+            self.bank.centers_W()[cand], source, self.bank.radius_m, dirs, depth_range
+        )
+        ids = choose_fields(cand, n_obs, k_obs, vis, c.fields_per_step)
+        if ids.numel() == 0:
+            return None
+        return sample_rays(
+            ids,
+            self.bank.centers_W()[ids],
+            source,
+            c.fields_per_step,
+            c.rays_per_field,
+            c.uniform_samples,
+            c.depth_samples,
+            self.bank.radius_m,
+            self.bank.truncation_m,
+            depth_range,
+            c.visibility_points,
+            self.generator,
+            dirs=dirs,
+        )
+
+    def step(self, source: KeyframeSource, observed_field_ids: Tensor | None = None) -> StepReport:
+        """One training step.
+
+        Args:
+            source: Keyframes with their current poses.
+            observed_field_ids: Fields seen in the current frame (sampled preferentially).
+
+        Returns:
+            Touched field ids, the weighted losses (floats) and the number of points.
+        """
+        batch = self.sample(source, observed_field_ids)
+        if batch is None or not bool(batch.field_valid.any()):
+            return StepReport(touched_field_ids=(), losses={}, points=0)
+        return self.step_on(batch)
+
+    def step_on(self, batch: RayBatch) -> StepReport:
+        """Forward, backward and optimizer update on a given batch (fixed-batch tests use it)."""
+        B, R, S = batch.l_s.shape
+        leaves = leaf_params(self.bank, batch.field_ids)
+        out = self.bank.forward(batch.field_ids, batch.p_W, leaves).reshape(B, R, S, 4)
+        losses = tsdf_losses(
+            out, batch, self.cfg, self.bank.truncation_m, self.map_cfg.geometry_factor
+        )
+        losses["total"].backward()
+        rows = torch.nonzero(batch.field_valid, as_tuple=True)[0]
+        self.optimizer.step(self.bank, batch.field_ids, leaves, rows)
+        self.steps += 1
+        self.last_batch = batch
+        values = torch.stack([losses[k].detach() for k in LOSS_NAMES]).tolist()
+        touched = tuple(int(i) for i in batch.field_ids[rows].tolist())
+        return StepReport(
+            touched_field_ids=touched,
+            losses=dict(zip(LOSS_NAMES, values, strict=True)),
+            points=B * R * S,
+        )
+
+    @torch.no_grad()
+    def evaluate(self, batch: RayBatch) -> dict[str, float]:
+        """Losses of the current parameters on a batch, without updating anything."""
+        B, R, S = batch.l_s.shape
+        out = self.bank.forward(batch.field_ids, batch.p_W).reshape(B, R, S, 4)
+        losses = tsdf_losses(
+            out, batch, self.cfg, self.bank.truncation_m, self.map_cfg.geometry_factor
+        )
+        return {k: float(v) for k, v in losses.items()}
+
+    def on_fields_added(self, ids: Tensor) -> None:
+        """No-op: the bank zeroes the moments and step counts of new fields."""
+
+    def on_fields_removed(self, ids: Tensor) -> None:
+        """No-op: the bank frees the rows (reinitialised on reuse)."""
+
+    def state_dict(self) -> dict:
+        """Sampler state (the optimizer state lives in the bank)."""
+        return {"steps": self.steps, "generator": self.generator.get_state()}
+
+    def load_state_dict(self, d: dict) -> None:
+        """Restore from :meth:`state_dict`."""
+        self.steps = int(d["steps"])
+        self.generator.set_state(d["generator"])
+
+
+def observed_fields(
+    bank: FieldBank,
+    T_W_C: np.ndarray,
+    depth_m: np.ndarray,
+    intrinsics: Intrinsics,
+    n_pixels: int = 500,
+    depth_range_m: tuple[float, float] | None = None,
+    generator: torch.Generator | None = None,
+) -> Tensor:
+    """Fields seen in a frame: a camera-to-point segment of a valid pixel passes within r.
+
+    Args:
+        bank: Field bank.
+        T_W_C: ``[4, 4]`` pose of the frame.
+        depth_m: ``[H, W]`` z-depth (0 = missing).
+        intrinsics: Camera of the frame.
+        n_pixels: Random valid pixels tested (digest §10.1 uses 500).
+        depth_range_m: Valid depth range; defaults to the bank's map config.
+        generator: CPU generator for the pixel draw.
+
+    Returns:
+        ``[m]`` long ids of observed fields (ascending), on the bank's device.
+    """
+    lo, hi = depth_range_m or (bank.cfg.min_depth_m, bank.cfg.max_depth_m)
+    ids = bank.alive_ids()
+    depth = torch.as_tensor(np.asarray(depth_m, np.float32))
+    valid = torch.nonzero(((depth > lo) & (depth <= hi)).reshape(-1), as_tuple=True)[0]
+    if ids.numel() == 0 or valid.numel() == 0:
+        return torch.zeros(0, dtype=torch.long, device=bank.device)
+    pick = valid[torch.randperm(valid.numel(), generator=generator)[:n_pixels]]
+    W = depth.shape[1]
+    v, u = (pick // W).float(), (pick % W).float()
+    intr = torch.tensor([intrinsics.fx, intrinsics.fy, intrinsics.cx, intrinsics.cy])
+    T = torch.as_tensor(np.asarray(T_W_C), dtype=torch.float32)
+    p_W = (pixel_rays_C(u, v, intr) * depth.reshape(-1)[pick, None]) @ T[:3, :3].T + T[:3, 3]
+    o_W = T[:3, 3]
+    c = bank.centers_W()[ids].cpu()  # [F, 3]
+    seg = p_W - o_W  # [P, 3]
+    t = ((c[None] - o_W) * seg[:, None]).sum(-1) / (seg * seg).sum(-1, keepdim=True)
+    closest = o_W + t.clamp(0, 1)[..., None] * seg[:, None]  # [P, F, 3]
+    near = ((closest - c[None]).norm(dim=-1) < bank.radius_m).any(dim=0)
+    return ids[near.to(ids.device)]
