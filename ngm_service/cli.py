@@ -70,7 +70,6 @@ def _settings(args: argparse.Namespace, **overrides):
 
 def _check(args: argparse.Namespace) -> int:
     import platform
-
     from importlib.metadata import version as _version
 
     import torch
