@@ -1,26 +1,211 @@
-"""Composition root: settings -> storage -> map -> trainer -> engine -> transport."""
+"""Composition root: settings -> device -> mapper -> engine -> Zenoh session -> server.
+
+``start_service`` builds a running service (used by ``serve``, ``demo``, benchmarks and tests);
+``serve`` runs one until SIGINT/SIGTERM; ``status`` prints a running service's status as JSON.
+"""
 
 from __future__ import annotations
 
 import argparse
+import logging
+import signal
 import sys
+import threading
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
 
 from ngm_service.config import NgmSettings
+
+logger = logging.getLogger(__name__)
+
+
+@dataclass
+class RunningService:
+    """A started service: engine, Zenoh server and the session they use.
+
+    Attributes:
+        settings: Effective settings.
+        engine: The running engine.
+        server: The Zenoh server.
+        session: The Zenoh session (the embedded router, or a client of one).
+        locators: Where clients connect (the router's bound endpoints).
+        owns_session: Close the session in ``close``.
+    """
+
+    settings: NgmSettings
+    engine: Any
+    server: Any
+    session: Any
+    locators: list[str]
+    owns_session: bool = True
+
+    @property
+    def endpoint(self) -> str:
+        """The first endpoint clients can connect to."""
+        return self.locators[0]
+
+    def close(self) -> None:
+        """Stop accepting, finish in-flight work, checkpoint (with a data dir), close."""
+        self.server.close()
+        self.engine.stop()
+        if self.owns_session:
+            self.session.close()
+
+
+def _build_mapper(settings: NgmSettings, device: Any) -> Any:
+    from ngm_service.engine.mapper import Mapper
+
+    return Mapper.from_settings(settings, device)
+
+
+def start_service(settings: NgmSettings, *, session: Any = None) -> RunningService:
+    """Build and start the service described by ``settings``.
+
+    Args:
+        settings: Effective settings (transport mode router: an embedded router listening on
+            ``transport.listen``; client: joins ``transport.connect``).
+        session: Use this open Zenoh session instead of opening one (not closed by ``close``).
+
+    Returns:
+        The running service.
+    """
+    import torch
+
+    from ngm_service import __version__
+    from ngm_service.core.device import choose_device
+    from ngm_service.engine import MappingEngine
+    from ngm_service.queries.mesh import mesh_to_bytes
+    from ngm_service.storage.checkpoint import config_hash
+    from ngm_service.transport.handlers import ServiceInfo
+    from ngm_service.transport.server import NgmServer
+    from ngm_service.transport.session import bound_locators, open_service_session
+
+    if settings.torch_threads:
+        torch.set_num_threads(settings.torch_threads)
+    device = choose_device(settings.device)
+    mapper = _build_mapper(settings, device)
+    eng = settings.engine
+    engine = MappingEngine(
+        mapper,
+        eng,
+        iterations_per_frame=settings.training.iterations_per_frame,
+        device=str(device),
+        data_dir=settings.storage.data_dir,
+        mesh_encoder=mesh_to_bytes,
+        config_hash=config_hash(settings.model_dump(mode="json")),
+    )
+    engine.recover()
+    engine.start()
+    tc = settings.transport
+    owns = session is None
+    session = open_service_session(tc) if session is None else session
+    locators = (bound_locators(session) if tc.mode == "router" else []) or list(
+        tc.listen if tc.mode == "router" else tc.connect
+    )
+    info = ServiceInfo(
+        map_id=tc.map_id,
+        profile=settings.profile,
+        service_version=__version__,
+        max_query_points=tc.max_query_points,
+        query_timeout_s=eng.query_timeout_s,
+        ingest_timeout_s=tc.ingest_timeout_s,
+        slow_timeout_s=eng.slow_query_timeout_s,
+    )
+    server = NgmServer(session, engine, tc, info)
+    server.start()
+    return RunningService(settings, engine, server, session, locators, owns)
+
+
+def apply_serve_args(args: argparse.Namespace, settings: NgmSettings) -> NgmSettings:
+    """Fold the ``serve`` command-line options into the settings."""
+    transport: dict[str, Any] = {}
+    if getattr(args, "map_id", None):
+        transport["map_id"] = args.map_id
+    if getattr(args, "connect", None):
+        transport.update(mode="client", connect=list(args.connect))
+    if getattr(args, "listen", None):
+        transport["listen"] = list(args.listen)
+    update: dict[str, Any] = {}
+    if transport:
+        update["transport"] = settings.transport.model_validate(
+            {**settings.transport.model_dump(), **transport}
+        )
+    if getattr(args, "data_dir", None):
+        update["storage"] = settings.storage.model_copy(update={"data_dir": Path(args.data_dir)})
+    if getattr(args, "mode", None):
+        update["engine"] = settings.engine.model_copy(update={"mode": args.mode})
+    return settings.model_copy(update=update)
+
+
+def _setup_logging(level: str) -> None:
+    logging.basicConfig(
+        level=level, stream=sys.stderr, format="%(asctime)s %(levelname)s %(name)s: %(message)s"
+    )
+
+
+def _status_line(service: RunningService) -> str:
+    from ngm_service.engine import GetStatus
+
+    st = service.engine.call(GetStatus(), 5.0)
+    m = st.map
+    return (
+        f"keyframes={m.keyframes} fields={m.fields} iterations={m.iterations} "
+        f"it/s={st.iterations_per_s:.1f} queue={st.queues.total} version={m.map_version}"
+    )
 
 
 def serve(args: argparse.Namespace, settings: NgmSettings) -> int:
     """Run the service until SIGINT/SIGTERM."""
-    print("ngm-service serve: not implemented yet (issue 3)", file=sys.stderr)
-    return 3
+    settings = apply_serve_args(args, settings)
+    _setup_logging(settings.log_level)
+    stop = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.set())
+    import zenoh
+
+    try:
+        service = start_service(settings)
+    except (RuntimeError, ValueError, zenoh.ZError) as exc:
+        logger.error("cannot start: %s", exc)
+        return 1
+    logger.info(
+        "ngm-service up: map %r, device %s, profile %s, endpoint %s",
+        settings.transport.map_id,
+        service.engine.device,
+        settings.profile,
+        service.endpoint,
+    )
+    try:
+        while not stop.wait(settings.engine.status_interval_s):
+            try:
+                logger.info("status: %s", _status_line(service))
+            except Exception as exc:  # the log line must never stop the service
+                logger.warning("status unavailable: %s", exc)
+    finally:
+        logger.info("shutting down")
+        service.close()
+    logger.info("bye")
+    return 0
 
 
 def demo(args: argparse.Namespace, settings: NgmSettings) -> int:
-    """Run the end-to-end demo."""
-    print("ngm-service demo: not implemented yet (issue 3)", file=sys.stderr)
-    return 3
+    """Run the end-to-end demo (see ``ngm_service.demo``)."""
+    from ngm_service.demo import run_demo
+
+    _setup_logging("WARNING")
+    return run_demo(args, settings)
 
 
 def status(args: argparse.Namespace) -> int:
     """Print a running service's status as JSON."""
-    print("ngm-service status: not implemented yet (issue 3)", file=sys.stderr)
-    return 3
+    from ngm_client import NgmClient, NgmError
+
+    try:
+        with NgmClient.connect(args.connect, args.map_id, connect_timeout_s=args.timeout) as ngm:
+            reply = ngm.status(timeout_s=args.timeout)
+    except NgmError as exc:
+        print(f"ngm-service status: {type(exc).__name__}: {exc}", file=sys.stderr)
+        return 1
+    print(reply.model_dump_json(indent=2))
+    return 0

@@ -14,6 +14,11 @@ class EngineConfig(BaseModel):
 
     mode: Literal["continuous", "lockstep"] = "continuous"
     """continuous: train whenever idle; lockstep: N_it steps per keyframe (reproducible)."""
+    ack: Literal["accepted", "applied"] = "accepted"
+    """When ingest is acknowledged. accepted: once validated, deduplicated and queued in the
+    bounded in-memory ingest queue (the keyframe store is in memory too); applied: once the
+    mapper stored the keyframe (waits for the training step in progress). Lockstep mode always
+    acknowledges after the keyframe's training steps."""
     query_queue_size: int = Field(64, ge=1)
     """Pending queries before BUSY."""
     ingest_queue_size: int = Field(32, ge=1)
@@ -22,3 +27,23 @@ class EngineConfig(BaseModel):
     """Deadline of a query inside the engine."""
     status_interval_s: float = Field(10.0, gt=0)
     """Seconds between the one-line status log messages."""
+    slow_query_timeout_s: float = Field(300.0, gt=0)
+    """Deadline of a mesh or render query inside the engine."""
+    slow_queue_size: int = Field(8, ge=1)
+    """Pending mesh / render queries before BUSY."""
+    render_chunk_pixels: int = Field(16_384, ge=256)
+    """Pixels rendered per unit of work; SDF queries are served between units."""
+    event_interval_s: float = Field(1.0, gt=0)
+    """Least seconds between two 'training' map events."""
+    query_grace_s: float = Field(0.05, ge=0)
+    """After answering a query, hold training this long so that the client's next query runs at
+    once instead of waiting for a whole training step (0: train right away)."""
+    max_train_gap_s: float = Field(1.0, gt=0)
+    """Under a continuous stream of queries, still run a training step at least this often."""
+    idle_wait_s: float = Field(0.05, gt=0)
+    """Longest sleep of the worker when it has nothing to do (wakes at once on a command)."""
+    journal: bool = True
+    """With a data dir: write every keyframe and graph update to the write-ahead log (fsynced)
+    before it is acknowledged, and replay the log tail after the newest checkpoint at start."""
+    checkpoint_on_shutdown: bool = True
+    """Write a checkpoint on a clean shutdown when a data dir is set."""

@@ -28,3 +28,5 @@ class TransportConfig(BaseModel):
     """Threads that decode and validate requests per endpoint group."""
     channel_size: int = Field(64, ge=1)
     """Bound of every FifoChannel handler."""
+    ingest_timeout_s: float = Field(30.0, gt=0)
+    """Longest engine wait of an ingest or admin request, s (lockstep acks wait for training)."""

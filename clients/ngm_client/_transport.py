@@ -1,0 +1,131 @@
+"""The only module of ``ngm_client`` that calls Zenoh: sessions, requests, error mapping."""
+
+from __future__ import annotations
+
+import json
+import logging
+from collections.abc import Sequence
+from typing import Any
+
+import zenoh
+
+from ngm_client.errors import NgmServerError, NgmTimeout, NgmUnavailable, error_from_reply
+from ngm_schemas import ENCODING, ErrorReply, SchemaError, decode
+
+logger = logging.getLogger(__name__)
+
+PRIORITY_QUERY = zenoh.Priority.INTERACTIVE_HIGH
+"""SDF queries: ahead of bulk traffic (notes/zenoh.md §3.3)."""
+PRIORITY_INGEST = zenoh.Priority.DATA
+"""Keyframes, graph updates, status."""
+PRIORITY_BULK = zenoh.Priority.DATA_LOW
+"""Mesh, render, save: big replies that must not delay queries."""
+
+
+def client_config(endpoints: Sequence[str], connect_timeout_s: float) -> zenoh.Config:
+    """A hermetic client config: no scouting, no listening, waits for the router.
+
+    Args:
+        endpoints: Router endpoints, e.g. ``["tcp/127.0.0.1:7447"]``.
+        connect_timeout_s: How long ``open`` waits for a router (retrying every 0.1-1 s).
+
+    Returns:
+        The config.
+    """
+    cfg = zenoh.Config()
+    settings: dict[str, Any] = {
+        "mode": "client",
+        "scouting/multicast/enabled": False,
+        "scouting/gossip/enabled": False,
+        "listen/endpoints": [],
+        "connect/endpoints": list(endpoints),
+        "connect/timeout_ms": max(1, int(connect_timeout_s * 1000)),
+        "connect/retry": {
+            "period_init_ms": 100,
+            "period_max_ms": 1000,
+            "period_increase_factor": 2,
+        },
+    }
+    for key, value in settings.items():
+        cfg.insert_json5(key, json.dumps(value))
+    return cfg
+
+
+def open_session(endpoints: Sequence[str], connect_timeout_s: float) -> zenoh.Session:
+    """Open a client session to a router.
+
+    Raises:
+        NgmUnavailable: No router answered within ``connect_timeout_s``.
+    """
+    try:
+        return zenoh.open(client_config(endpoints, connect_timeout_s))
+    except zenoh.ZError as exc:
+        raise NgmUnavailable(f"cannot reach a Zenoh router at {list(endpoints)}: {exc}") from None
+
+
+def request(
+    session: zenoh.Session,
+    key: str,
+    payload: bytes,
+    *,
+    timeout_s: float,
+    priority: zenoh.Priority,
+) -> bytes:
+    """One query, one answer: the reply's payload, or the matching ``NgmError``.
+
+    Args:
+        session: Open session.
+        key: Key expression of the endpoint.
+        payload: Encoded request.
+        timeout_s: Longest wait for the reply.
+        priority: Zenoh priority of the query (its reply inherits it).
+
+    Returns:
+        The reply payload.
+
+    Raises:
+        NgmUnavailable: No reply at all (no service, or it died).
+        NgmTimeout: Zenoh's own timeout.
+        NgmError: The service's error reply, mapped by code.
+    """
+    try:
+        replies = session.get(
+            key,
+            payload=payload,
+            encoding=ENCODING,
+            timeout=timeout_s,
+            priority=priority,
+            congestion_control=zenoh.CongestionControl.BLOCK,
+            consolidation=zenoh.ConsolidationMode.NONE,
+        )
+        reply = next(iter(replies), None)
+    except zenoh.ZError as exc:
+        raise NgmUnavailable(f"{key}: {exc}") from None
+    if reply is None:
+        raise NgmUnavailable(f"{key}: no service answered")
+    if reply.ok is not None:
+        return reply.ok.payload.to_bytes()
+    err = reply.err
+    if str(err.encoding) == ENCODING:
+        try:
+            error_reply = decode(err.payload.to_bytes(), ErrorReply)
+        except SchemaError as exc:
+            raise NgmServerError(f"{key}: unreadable error reply ({exc})") from None
+        raise error_from_reply(error_reply, key) from None
+    raise NgmTimeout(f"{key}: {err.payload.to_string()[:200]} after {timeout_s:.3g} s") from None
+
+
+def liveliness_present(session: zenoh.Session, key: str, timeout_s: float) -> bool:
+    """Whether a liveliness token on ``key`` is declared right now."""
+    try:
+        return any(r.ok is not None for r in session.liveliness().get(key, timeout=timeout_s))
+    except zenoh.ZError:
+        return False
+
+
+def decode_reply(data: bytes, model: type[Any], key: str) -> Any:
+    """Decode a reply payload, turning a malformed one into ``NgmServerError``."""
+    try:
+        return decode(data, model)
+    except SchemaError as exc:
+        raise NgmServerError(f"{key}: malformed reply ({exc})") from None

@@ -1,0 +1,393 @@
+"""The worker loop: the one thread that owns the device and the map.
+
+Each turn of the loop does one unit of work, always in this order:
+
+1. every waiting fast query (SDF, status), each checked against its deadline;
+2. one unit of the current slow query (a band of a rendered view, a mesh extraction);
+3. one ingest command (keyframe, graph update, frame pose, save, reset);
+4. one training step, except within ``query_grace_s`` of the last query (so that a client's
+   back-to-back queries do not each wait for a step; training still runs at least every
+   ``max_train_gap_s``). Continuous mode trains whenever there is data; lockstep mode runs
+   the ``iterations_per_frame`` steps owed to the last keyframe, whose ack waits for them.
+
+So a fast query waits for at most one unit of other work: one training step, one render band
+(``render_chunk_pixels``) or one mesh unit. A mapper with ``mesh_steps(voxel_size_m, bounds)``
+(a generator that yields between block batches and returns the ``MeshResult``) is meshed in
+those batches; otherwise ``mesh`` is one unit and its duration is the bound.
+"""
+
+from __future__ import annotations
+
+import logging
+import queue
+import threading
+import time
+from collections import deque
+from collections.abc import Callable, Generator
+from dataclasses import dataclass, replace
+from typing import Any
+
+import numpy as np
+
+from ngm_service.core.errors import DeadlineExceeded, NotReady
+from ngm_service.core.types import (
+    RenderResult,
+)
+from ngm_service.engine.commands import (
+    ApplyGraphUpdate,
+    Command,
+    EngineEvent,
+    EngineStatus,
+    ExtractMesh,
+    IngestKeyframe,
+    Lanes,
+    MapperLike,
+    QuerySdf,
+    RenderView,
+    ResetMap,
+    SaveMap,
+    SetFramePose,
+)
+from ngm_service.engine.config import EngineConfig
+
+logger = logging.getLogger(__name__)
+
+EventCallback = Callable[[EngineEvent], None]
+SlowJob = Generator[None, None, Any]
+
+
+@dataclass
+class _Lockstep:
+    """A keyframe whose ack waits for the training steps it is owed."""
+
+    command: Command
+    result: Any
+    steps_left: int
+
+
+class Worker:
+    """Runs commands and training on the calling thread (the engine starts it on its own).
+
+    Args:
+        mapper: The map composition; touched by this worker only.
+        lanes: Queues to serve.
+        cfg: Scheduling settings.
+        iterations_per_frame: Training steps per keyframe in lockstep mode.
+        device: Name of the device the map lives on (for status).
+        save: Writes a checkpoint of ``mapper.state_dict()``; returns its path.
+        on_event: Called (on this thread) after every change of the map; must not block.
+    """
+
+    def __init__(
+        self,
+        mapper: MapperLike,
+        lanes: Lanes,
+        cfg: EngineConfig,
+        *,
+        iterations_per_frame: int,
+        device: str = "cpu",
+        save: Callable[[dict[str, Any]], str] | None = None,
+        on_event: EventCallback | None = None,
+    ) -> None:
+        self.mapper = mapper
+        self._lanes = lanes
+        self._cfg = cfg
+        self._iterations_per_frame = iterations_per_frame
+        self.device = device
+        self.started_s = time.monotonic()
+        self._save = save
+        self.on_event = on_event
+        self._slow: tuple[Command, SlowJob] | None = None
+        self._lockstep: _Lockstep | None = None
+        self._has_data = False
+        self._last_event_s = 0.0
+        self.iterations = 0
+        self.step_times: deque[float] = deque(maxlen=256)
+        self.last_step_s = 0.0
+        self.version = mapper.map_version
+        self._last_query_s = float("-inf")
+        self.started_perf_s = time.perf_counter()
+
+    def mark_has_data(self) -> None:
+        """Allow training before the first keyframe (after a checkpoint was loaded)."""
+        self._has_data = True
+
+    # ---- the loop -------------------------------------------------------------------------
+
+    def run(self, stop: threading.Event, drain: threading.Event) -> None:
+        """Serve until ``stop`` is set; once ``drain`` is set, finish queued work, don't train.
+
+        Args:
+            stop: Ends the loop at the next turn.
+            drain: Stop training; return when every queue is empty.
+        """
+        while not stop.is_set():
+            self._lanes.wake.clear()
+            busy = self.turn(train=not drain.is_set())
+            self.version = self.mapper.map_version
+            if drain.is_set() and not busy:
+                return
+            if not busy:
+                self._lanes.wake.wait(self.idle_wait_s())
+
+    def turn(self, *, train: bool = True) -> bool:
+        """One turn of the loop (see the module doc).
+
+        Args:
+            train: Whether a training step may run (off while draining).
+
+        Returns:
+            True when any work was done.
+        """
+        busy = self._serve_fast()
+        if busy:
+            self._last_query_s = time.perf_counter()
+        if self._slow_unit():
+            return True
+        if self._lockstep is None and self._ingest_one():
+            return True
+        if self._lockstep is not None and not train:
+            self._finish_lockstep()
+            return True
+        if not train or self._holding_for_queries():
+            return busy
+        return self._train_one()
+
+    def _holding_for_queries(self) -> bool:
+        """Query grace: right after a query, wait for the next one instead of training, unless
+        training has waited ``max_train_gap_s`` already."""
+        now = time.perf_counter()
+        if now - self._last_query_s >= self._cfg.query_grace_s:
+            return False
+        last_step = self.step_times[-1] if self.step_times else self.started_perf_s
+        return now - last_step < self._cfg.max_train_gap_s
+
+    def idle_wait_s(self) -> float:
+        """How long the loop may sleep when idle (shorter while a query grace runs out)."""
+        grace_left = self._last_query_s + self._cfg.query_grace_s - time.perf_counter()
+        if grace_left > 0:
+            return min(self._cfg.idle_wait_s, grace_left)
+        return self._cfg.idle_wait_s
+
+    # ---- lanes ----------------------------------------------------------------------------
+
+    def _serve_fast(self) -> bool:
+        served = False
+        while True:
+            try:
+                cmd = self._lanes.fast.get_nowait()
+            except queue.Empty:
+                return served
+            served = True
+            self._execute(cmd, self._run_fast)
+
+    def _slow_unit(self) -> bool:
+        if self._slow is None:
+            try:
+                cmd = self._lanes.slow.get_nowait()
+            except queue.Empty:
+                return False
+            if not self._start(cmd):
+                return True
+            self._slow = (cmd, self._slow_job(cmd))
+        cmd, job = self._slow
+        try:
+            next(job)
+        except StopIteration as done:
+            self._slow = None
+            self.version = self.mapper.map_version
+            cmd.future.set_result(done.value)
+        except Exception as exc:  # the future carries it to the transport
+            self._slow = None
+            cmd.future.set_exception(exc)
+        return True
+
+    def _ingest_one(self) -> bool:
+        frame = self._lanes.take_frame()
+        if frame is not None:
+            self._execute(frame, self._run_ingest)
+        try:
+            cmd = self._lanes.ingest.get_nowait()
+        except queue.Empty:
+            return frame is not None
+        self._execute(cmd, self._run_ingest)
+        return True
+
+    def _train_one(self) -> bool:
+        if not self._has_data:
+            return False
+        if self._cfg.mode == "lockstep" and self._lockstep is None:
+            return False
+        t0 = time.perf_counter()
+        try:
+            self.mapper.train_step()
+        except NotReady:
+            self._has_data = False
+            return False
+        except Exception:  # a failing step must not kill the worker; it is logged once per step
+            logger.exception("training step failed")
+            self._fail_lockstep()
+            return False
+        now = time.perf_counter()
+        self.last_step_s = now - t0
+        self.step_times.append(now)
+        self.iterations += 1
+        self._lockstep_step()
+        self._maybe_training_event(now)
+        return True
+
+    # ---- execution ------------------------------------------------------------------------
+
+    @staticmethod
+    def _start(cmd: Command) -> bool:
+        if not cmd.future.set_running_or_notify_cancel():
+            return False
+        if cmd.expired():
+            cmd.future.set_exception(DeadlineExceeded("deadline passed while the request queued"))
+            return False
+        return True
+
+    def _execute(self, cmd: Command, run: Callable[[Command], Any]) -> None:
+        if not self._start(cmd):
+            return
+        try:
+            result = run(cmd)
+        except Exception as exc:  # the future carries it to the transport
+            cmd.future.set_exception(exc)
+            return
+        self.version = self.mapper.map_version
+        if result is not _DEFERRED:
+            cmd.future.set_result(result)
+
+    def _run_fast(self, cmd: Command) -> Any:
+        if isinstance(cmd, QuerySdf):
+            return self.mapper.sdf(cmd.p_W, with_grad=cmd.with_grad, with_color=cmd.with_color)
+        return self.engine_status()
+
+    def engine_status(self) -> EngineStatus:
+        """Counters of the map and the worker (call on the worker thread)."""
+        now = time.perf_counter()
+        recent = [t for t in self.step_times if now - t <= 5.0]
+        span = now - recent[0] if len(recent) > 1 else 0.0
+        rate = (len(recent) - 1) / span if span > 0 else 0.0
+        return EngineStatus(
+            map=self.mapper.status(),
+            device=self.device,
+            mode=self._cfg.mode,
+            queues=self._lanes.depths(),
+            iterations_per_s=rate,
+            uptime_s=time.monotonic() - self.started_s,
+            training=bool(self.step_times) and now - self.step_times[-1] < 1.0,
+        )
+
+    def _run_ingest(self, cmd: Command) -> Any:
+        if isinstance(cmd, IngestKeyframe):
+            return self._ingest_keyframe(cmd)
+        if isinstance(cmd, ApplyGraphUpdate):
+            result = self.mapper.apply_graph_update(cmd.update)
+            if not result.duplicate:
+                self._emit(
+                    "graph", fields_moved=tuple(result.fields_moved), graph_seq=cmd.update.seq
+                )
+            return result
+        if isinstance(cmd, SetFramePose):
+            self.mapper.set_frame_pose(cmd.T_W_C, cmd.timestamp_s)
+            return None
+        if isinstance(cmd, SaveMap):
+            if self._save is None:
+                raise NotReady("the service has no data dir to save to")
+            return self._save(self.mapper.state_dict())
+        if isinstance(cmd, ResetMap):
+            self.mapper.reset()
+            self._has_data = False
+            self._emit("reset")
+            return None
+        raise TypeError(f"not an ingest command: {type(cmd).__name__}")
+
+    def _ingest_keyframe(self, cmd: IngestKeyframe) -> Any:
+        result = self.mapper.add_keyframe(cmd.keyframe)
+        if result.duplicate:
+            return result
+        self._has_data = True
+        self._emit(
+            "keyframe",
+            fields_added=tuple(result.fields_added),
+            keyframe_id=cmd.keyframe.keyframe_id,
+        )
+        if self._cfg.mode == "lockstep" and self._iterations_per_frame > 0:
+            self._lockstep = _Lockstep(cmd, result, self._iterations_per_frame)
+            return _DEFERRED
+        return result
+
+    def _slow_job(self, cmd: Command) -> SlowJob:
+        if isinstance(cmd, ExtractMesh):
+            steps = getattr(self.mapper, "mesh_steps", None)
+            if steps is not None:  # a mapper that meshes in block batches, yielding between
+                return steps(cmd.voxel_size_m, cmd.bounds)
+            return _one_unit(lambda: self.mapper.mesh(cmd.voxel_size_m, cmd.bounds))
+        if isinstance(cmd, RenderView):
+            return self._render_bands(cmd)
+        raise TypeError(f"not a slow command: {type(cmd).__name__}")
+
+    def _render_bands(self, cmd: RenderView) -> SlowJob:
+        # A pinhole band of rows [v0, v0 + h) is the same camera with cy shifted by v0: exact.
+        K = cmd.intrinsics
+        rows = max(1, min(K.height, self._cfg.render_chunk_pixels // max(1, K.width)))
+        parts: list[RenderResult] = []
+        for v0 in range(0, K.height, rows):
+            if parts:
+                yield  # serve waiting fast queries between two bands
+            band = replace(K, cy=K.cy - v0, height=min(rows, K.height - v0))
+            parts.append(self.mapper.render(cmd.T_W_C, band))
+        return _stack_bands(parts)
+
+    # ---- lockstep -------------------------------------------------------------------------
+
+    def _lockstep_step(self) -> None:
+        if self._lockstep is None:
+            return
+        self._lockstep.steps_left -= 1
+        if self._lockstep.steps_left <= 0:
+            self._finish_lockstep()
+
+    def _finish_lockstep(self) -> None:
+        pending, self._lockstep = self._lockstep, None
+        self.version = self.mapper.map_version
+        if pending is not None:
+            pending.command.future.set_result(pending.result)
+
+    def _fail_lockstep(self) -> None:
+        # The keyframe is stored; only its training failed. Ack it so the client moves on.
+        self._finish_lockstep()
+
+    # ---- events ---------------------------------------------------------------------------
+
+    def _emit(self, kind: str, **kw: Any) -> None:
+        if self.on_event is None:
+            return
+        try:
+            self.on_event(EngineEvent(kind=kind, map_version=self.mapper.map_version, **kw))
+        except Exception:  # an observer must never break the worker
+            logger.exception("map event callback failed")
+
+    def _maybe_training_event(self, now: float) -> None:
+        if now - self._last_event_s >= self._cfg.event_interval_s:
+            self._last_event_s = now
+            self._emit("training")
+
+
+_DEFERRED = object()
+"""Marker: the command's future is resolved later (a lockstep keyframe)."""
+
+
+def _one_unit(fn: Callable[[], Any]) -> SlowJob:
+    return fn()
+    yield  # unreachable: makes this a generator that finishes in one unit
+
+
+def _stack_bands(parts: list[RenderResult]) -> RenderResult:
+    def cat(name: str) -> np.ndarray | None:
+        arrays = [getattr(p, name) for p in parts]
+        return None if any(a is None for a in arrays) else np.concatenate(arrays, axis=0)
+
+    return RenderResult(rgb=cat("rgb"), depth_m=cat("depth_m"), normals_W=cat("normals_W"))
