@@ -28,6 +28,8 @@ class EncodingConfig(BaseModel):
     """Standard deviation of the initial table values."""
     compile: Literal["auto", "on", "off"] = "auto"
     """torch.compile of the index maths: auto tries it and falls back to eager on failure."""
+    compile_background: bool = True
+    """Compile new shapes in a background thread (calls run eager meanwhile, never stall)."""
     hash_min_resolution: int = Field(16, ge=1)
     """Voxel hash grid only: cells per field-cube edge at the coarsest level."""
     hash_max_resolution: int = Field(2048, ge=1)

@@ -10,6 +10,7 @@ GIL.
 
 from __future__ import annotations
 
+import functools
 import logging
 import threading
 from abc import ABC, abstractmethod
@@ -43,94 +44,139 @@ def _per_channel(fn, channels: int, threaded: bool) -> list:
     return [first, *[f.result() for f in futures]]
 
 
-def gather_sum(table: Tensor, idx: Tensor, w: Tensor) -> Tensor:
-    """``[B, L, C, N]``: ``sum_v w * table[c][idx]`` for every channel (fused when compiled)."""
+def gather_sum(table: Tensor, idx: Tensor, w: Tensor, channels: int, stride: int) -> Tensor:
+    """``[B, L, C, N]``: ``sum_v w * table[idx + c * stride]`` per channel (fused when compiled)."""
     i = idx.long()
-    return torch.stack([(table[c][i] * w).sum(2) for c in range(table.shape[0])], dim=2)
+    return torch.stack([(table[i + c * stride] * w).sum(2) for c in range(channels)], dim=2)
 
 
 class CompiledOrEager:
     """``torch.compile(fn)`` with a permanent, logged fallback to ``fn`` on any failure.
 
-    Shapes are static, so every new input shape costs a cold compile (seconds); only the first
-    ``max_shapes`` distinct shapes are compiled (the training batch, a few fixed query chunk
-    sizes) and any other shape runs eager, so odd-sized requests never stall on a compile.
+    Shapes are static, so every new input shape costs a cold compile (seconds to a minute on a
+    busy CPU). Only the first ``max_shapes`` distinct shapes are compiled (the training batch, a
+    few fixed query chunk sizes); other shapes run eager. With ``background``, a new shape is
+    compiled in a daemon thread on copies of its first inputs while calls keep running eager,
+    so nothing ever stalls on a compile; the compiled kernel takes over once it is ready.
 
     Args:
-        fn: The eager function.
+        fn: The eager function (tensor arguments only).
         enabled: False runs eager from the start.
-        max_shapes: Distinct input-shape signatures that may be compiled.
+        max_shapes: Distinct input signatures (shape, stride, dtype, device) that may compile.
+        background: Compile off the calling thread.
     """
 
-    def __init__(self, fn, enabled: bool, max_shapes: int = 4) -> None:
+    def __init__(self, fn, enabled: bool, max_shapes: int = 4, background: bool = True):
         self.fn = fn
         self.active = enabled
         self.max_shapes = max_shapes
-        self._shapes: set[tuple] = set()
+        self.background = background
+        self._ready: dict[tuple, bool] = {}  # signature -> compiled and usable
         self._compiled = None
+        self._lock = threading.Lock()
+        self._threads: list[threading.Thread] = []
 
-    def __call__(self, *args):
+    @property
+    def name(self) -> str:
+        return getattr(self.fn, "__name__", None) or getattr(self.fn, "func", self.fn).__name__
+
+    def _fail(self, exc: Exception) -> None:
+        logger.warning("torch.compile of %s failed, using eager: %s", self.name, exc)
+        self.active = False
+
+    def _compile(self, key: tuple, args: tuple) -> None:
+        try:
+            with self._lock:
+                if self._compiled is None:
+                    self._compiled = torch.compile(self.fn, dynamic=False)
+            with torch.no_grad():
+                self._compiled(*args)
+            self._ready[key] = True
+        except Exception as exc:  # compile problems must never break the service
+            self._fail(exc)
+
+    def wait(self, timeout_s: float | None = None) -> None:
+        """Block until the background compiles started so far have finished."""
+        for t in list(self._threads):
+            t.join(timeout_s)
+
+    def __call__(self, *args, allow_new: bool = True):
+        """Run compiled where ready; ``allow_new=False`` never starts a new compile."""
         if not self.active:
             return self.fn(*args)
-        key = tuple((tuple(a.shape), a.dtype, a.device) for a in args)
-        if key not in self._shapes:
-            if len(self._shapes) >= self.max_shapes:
+        key = tuple((tuple(a.shape), a.stride(), a.dtype, a.device) for a in args)
+        if key not in self._ready:
+            if not allow_new or len(self._ready) >= self.max_shapes:
                 return self.fn(*args)
-            self._shapes.add(key)
+            self._ready[key] = False
+            if self.background:
+                copies = tuple(a.detach().clone() for a in args)
+                t = threading.Thread(
+                    target=self._compile,
+                    args=(key, copies),
+                    daemon=True,
+                    name=f"ngm-compile-{self.name}",
+                )
+                self._threads.append(t)
+                t.start()
+            else:
+                self._compile(key, args)
+        if not self._ready[key] or not self.active:
+            return self.fn(*args)
         try:
-            if self._compiled is None:
-                self._compiled = torch.compile(self.fn, dynamic=False)
             with torch.no_grad():
                 return self._compiled(*args)
-        except Exception as exc:  # compile problems must never break the service
-            logger.warning("torch.compile of %s failed, using eager: %s", self.fn.__name__, exc)
-            self.active = False
-            self._compiled = None
+        except Exception as exc:  # e.g. a recompile that fails later
+            self._fail(exc)
             return self.fn(*args)
 
 
 class GatherSoA(torch.autograd.Function):
-    """``out[c] = sum_v w[v] * table[c][idx[v]]`` with a scatter-add backward per channel.
+    """``out[c] = sum_v w[v] * table[idx[v] + c * stride]`` with a scatter-add backward.
 
-    Shapes: table ``[C, M]``, idx int32/int64 ``[B, L, V, N]`` (values in ``[0, M)``),
-    w ``[B, L, V, N]``; output ``[B, L, C, N]``. ``fused`` (optional) computes the forward in
-    one pass (the compiled :func:`gather_sum`); the backward is always the eager 1-D
-    ``index_add_``, which beats compiled scatters on CPU.
+    ``table`` is the flat ``[B * C * L * T]`` view of a batch of ``[B, C, L, T]`` tables, so
+    channel c of every field is reached by the same row indices shifted by ``c * stride``
+    (``stride = L * T``): no layout copy, and each channel is a contiguous 1-D view for
+    ``index_select`` / ``index_add_``. idx int32/int64 ``[B, L, V, N]``, w ``[B, L, V, N]``,
+    output ``[B, L, C, N]``. ``fused`` (optional) computes the forward in one pass (the compiled
+    :func:`gather_sum`); the backward is always the eager 1-D ``index_add_``, which beats
+    compiled scatters on CPU.
     """
 
     @staticmethod
-    def forward(ctx, table: Tensor, idx: Tensor, w: Tensor, threaded: bool, fused=None):
+    def forward(ctx, table, idx, w, threaded: bool, fused, channels: int, stride: int):
         ctx.save_for_backward(table, idx, w)
-        ctx.threaded = threaded
+        ctx.threaded, ctx.channels, ctx.stride = threaded, channels, stride
         if fused is not None:
             return fused(table, idx, w)
         idx_flat = idx.reshape(-1)
 
         def gather(c: int) -> Tensor:
-            g = table[c].index_select(0, idx_flat).view(idx.shape)
+            g = table[c * stride :].index_select(0, idx_flat).view(idx.shape)
             return (g * w).sum(dim=2)
 
-        return torch.stack(_per_channel(gather, table.shape[0], threaded), dim=2)
+        return torch.stack(_per_channel(gather, channels, threaded), dim=2)
 
     @staticmethod
     def backward(ctx, grad_out: Tensor):
         table, idx, w = ctx.saved_tensors
+        C, stride = ctx.channels, ctx.stride
         idx_flat = idx.reshape(-1)
         grad_table = grad_w = None
         if ctx.needs_input_grad[0]:
             grad_table = torch.zeros_like(table)
 
-            def scatter(c: int) -> None:
+            def scatter(c: int) -> None:  # channels write disjoint blocks: thread-safe
                 gw = grad_out[:, :, c, None, :] * w
-                grad_table[c].index_add_(0, idx_flat, gw.reshape(-1))
+                grad_table[c * stride :].index_add_(0, idx_flat, gw.reshape(-1))
 
-            _per_channel(scatter, table.shape[0], ctx.threaded)
+            _per_channel(scatter, C, ctx.threaded)
         if ctx.needs_input_grad[2]:
             grad_w = torch.zeros_like(w)
-            for c in range(table.shape[0]):
-                g = table[c].index_select(0, idx_flat).view(idx.shape)
+            for c in range(C):
+                g = table[c * stride :].index_select(0, idx_flat).view(idx.shape)
                 grad_w = grad_w + grad_out[:, :, c, None, :] * g
-        return grad_table, None, grad_w, None, None
+        return grad_table, None, grad_w, None, None, None, None
 
 
 class Encoding(ABC):
@@ -153,8 +199,11 @@ class Encoding(ABC):
         self.table_size = 2**cfg.log2_table_size
         self.out_dim = self.levels * self.features
         enabled = cfg.compile != "off"
-        self._index_fn = CompiledOrEager(self.index_maths, enabled)
-        self._gather_fn = CompiledOrEager(gather_sum, enabled)
+        bg = cfg.compile_background
+        self._index_fn = CompiledOrEager(self.index_maths, enabled, background=bg)
+        self._stride = self.levels * self.table_size  # between the channels of one field
+        gather = functools.partial(gather_sum, channels=self.features, stride=self._stride)
+        self._gather_fn = CompiledOrEager(gather, enabled, background=bg)
 
     @abstractmethod
     def shift_init(self, n: int, generator: torch.Generator) -> Tensor:
@@ -169,43 +218,56 @@ class Encoding(ABC):
             shift: ``[B, L, 3]`` per-field lattice shifts.
 
         Returns:
-            ``(idx int32 [B, L, V, N], w [B, L, V, N])``; ``idx`` addresses the flattened
-            ``[B * L * T]`` table of the batch.
+            ``(idx int32 [B, L, V, N], w [B, L, V, N])``; ``idx`` addresses channel 0 in the
+            flattened ``[B, C, L, T]`` tables of the batch.
         """
 
     def _level_offsets(self, B: int, device: torch.device) -> Tensor:
-        """``[B, L, 1, 1]`` int32 row offset of each (field, level) table."""
-        off = torch.arange(B * self.levels, device=device, dtype=torch.int32) * self.table_size
-        return off.view(B, self.levels, 1, 1)
+        """``[B, L, 1, 1]`` int32 offset of channel 0 of each (field, level) table in the flat
+        ``[B, C, L, T]`` batch of tables."""
+        b = torch.arange(B, device=device, dtype=torch.int32) * (self.features * self._stride)
+        lvl = torch.arange(self.levels, device=device, dtype=torch.int32) * self.table_size
+        return (b[:, None] + lvl[None, :]).view(B, self.levels, 1, 1)
+
+    def wait_compiled(self, timeout_s: float | None = None) -> None:
+        """Block until background compiles have finished (benchmarks, warm-up)."""
+        self._index_fn.wait(timeout_s)
+        self._gather_fn.wait(timeout_s)
 
     @property
     def compile_active(self) -> bool:
         """True while the compiled index maths is in use (false after a fallback)."""
         return self._index_fn.active
 
-    def indices(self, u: Tensor, shift: Tensor) -> tuple[Tensor, Tensor]:
-        """:meth:`index_maths`, through ``torch.compile`` when enabled and nothing needs grad."""
+    def indices(self, u: Tensor, shift: Tensor, allow_new: bool = True) -> tuple[Tensor, Tensor]:
+        """:meth:`index_maths`, through ``torch.compile`` when enabled and nothing needs grad.
+
+        ``allow_new=False`` uses the compiled kernel only for already compiled shapes.
+        """
         if u.requires_grad or shift.requires_grad:
             return self.index_maths(u, shift)
-        return self._index_fn(u, shift)
+        return self._index_fn(u, shift, allow_new=allow_new)
 
-    def encode(self, u: Tensor, table: Tensor, shift: Tensor) -> Tensor:
+    def encode(self, u: Tensor, table: Tensor, shift: Tensor, allow_new: bool = True) -> Tensor:
         """Features of points in their fields.
 
         Args:
             u: ``[B, N, 3]`` unit-cube coordinates.
             table: ``[B, C, L, T]`` tables of the B fields.
             shift: ``[B, L, 3]`` lattice shifts.
+            allow_new: May start a cold compile for a new shape (seconds).
 
         Returns:
             ``[B, L * C, N]`` features (level-major).
         """
         B, N, _ = u.shape
-        idx, w = self.indices(u, shift)
-        flat = table.transpose(0, 1).reshape(self.features, -1)  # [C, B*L*T]
+        idx, w = self.indices(u, shift, allow_new)
+        flat = table.reshape(-1)  # a view when the rows were gathered (contiguous)
         threaded = flat.device.type == "cpu" and self.cfg.channel_threads
-        fused = self._gather_fn if self._gather_fn.active and not w.requires_grad else None
-        out = GatherSoA.apply(flat, idx, w, threaded, fused)  # [B, L, C, N]
+        fused = None
+        if self._gather_fn.active and not w.requires_grad:
+            fused = functools.partial(self._gather_fn, allow_new=allow_new)
+        out = GatherSoA.apply(flat, idx, w, threaded, fused, self.features, self._stride)
         return out.reshape(B, self.out_dim, N)
 
 

@@ -1,7 +1,7 @@
 """All fields of the map as stacked tensors, field dimension first, evaluated in batches.
 
-Per field: a hash encoding (table ``[C, L, T]``, channel-major so that a batch of tables
-flattens to the per-channel layout the gather wants) -> Linear -> ReLU -> Linear -> (r, g, b, s),
+Per field: a hash encoding (table ``[C, L, T]``; a batch of tables is gathered through its flat
+1-D view, channel c at a fixed offset) -> Linear -> ReLU -> Linear -> (r, g, b, s),
 s = SDF / tau. The MLP runs as batched matmuls with points innermost (``[B, D, N]``).
 Slots are preallocated and the capacity doubles when it runs out. The bank also holds the
 per-field Adam moments (``moments``) so that growth, removal and checkpoints stay in one place.
@@ -177,13 +177,23 @@ class FieldBank:
         return {k: v.index_select(0, field_ids) for k, v in self.params.items()}
 
     def to_unit_cube(self, field_ids: Tensor, p_W: Tensor) -> Tensor:
-        """World points ``[B, N, 3]`` -> each field's unit-cube coordinates ``[B, N, 3]``."""
+        """World points ``[B, N, 3]`` -> each field's unit-cube coordinates ``[B, N, 3]``.
+
+        The result is a transposed view of a ``[B, 3, N]`` tensor: the index maths reads each
+        coordinate as a contiguous row, which lets the compiled kernel vectorise its first pass.
+        """
         T = self.T_W_F.index_select(0, field_ids)
-        p_F = (p_W - T[:, None, :3, 3]) @ T[:, :3, :3]  # row form of R^T (p - t)
-        return p_F * (0.5 / self.radius_m) + 0.5
+        R_t = T[:, :3, :3].transpose(1, 2)
+        p_F = torch.bmm(R_t, (p_W - T[:, None, :3, 3]).transpose(1, 2))  # R^T (p - t), [B, 3, N]
+        return (p_F * (0.5 / self.radius_m) + 0.5).transpose(1, 2)
 
     def forward(
-        self, field_ids: Tensor, p_W: Tensor, params: dict[str, Tensor] | None = None
+        self,
+        field_ids: Tensor,
+        p_W: Tensor,
+        params: dict[str, Tensor] | None = None,
+        *,
+        compile_new_shapes: bool = True,
     ) -> Tensor:
         """Raw outputs ``(r, g, b, s)`` of fields ``field_ids [B]`` at ``p_W [B, N, 3]``.
 
@@ -192,6 +202,8 @@ class FieldBank:
             p_W: ``[B, N, 3]`` world points (equal N per field; pad outside).
             params: Optional gathered rows (e.g. leaf tensors for training), aligned with
                 ``field_ids``; None evaluates the bank's own rows.
+            compile_new_shapes: With compile on, a new (B, N) may trigger a cold compile
+                (seconds); False runs such shapes eager.
 
         Returns:
             ``[B, N, 4]``.
@@ -200,15 +212,27 @@ class FieldBank:
         if params is None:
             params = self.gather_params(field_ids)
         u = self.to_unit_cube(field_ids, p_W)
-        feat = self.encoding.encode(u, params["table"], self.shift.index_select(0, field_ids))
+        shift = self.shift.index_select(0, field_ids)
+        feat = self.encoding.encode(u, params["table"], shift, compile_new_shapes)
         h = torch.relu(torch.baddbmm(params["b1"][:, :, None], params["w1"], feat))
         out = torch.baddbmm(params["b2"][:, :, None], params["w2"], h)  # [B, 4, N]
         return out.transpose(1, 2)
 
     @torch.no_grad()
-    def infer(self, field_ids: Tensor, p_W: Tensor) -> Tensor:
-        """:meth:`forward` without autograd (may use the compiled index maths)."""
-        return self.forward(field_ids, p_W)
+    def infer(self, field_ids: Tensor, p_W: Tensor, *, compile_new_shapes: bool = False) -> Tensor:
+        """:meth:`forward` without autograd.
+
+        Uses the compiled kernels for shapes already compiled (the training batch, or those of
+        :meth:`warm_up`); by default a new shape runs eager instead of stalling on a compile.
+        """
+        return self.forward(field_ids, p_W, compile_new_shapes=compile_new_shapes)
+
+    def warm_up(self, n_fields: int, n_points: int) -> None:
+        """Compile (when enabled) the ``[n_fields, n_points]`` shape, e.g. a query chunk size."""
+        ids = torch.zeros(n_fields, dtype=torch.long, device=self.device)
+        p_W = torch.zeros(n_fields, n_points, 3, device=self.device)
+        self.infer(ids, p_W, compile_new_shapes=True)
+        self.encoding.wait_compiled()
 
     # ---------------------------------------------------------------------- state
     def state_dict(self) -> dict:

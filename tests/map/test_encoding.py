@@ -44,7 +44,8 @@ def test_weights_are_a_partition_of_unity(kind: str) -> None:
     assert idx.shape == w.shape == (3, enc.levels, enc.vertices, 100)
     assert (w >= -1e-6).all()
     torch.testing.assert_close(w.sum(2), torch.ones(3, enc.levels, 100), atol=1e-5, rtol=0)
-    lo = torch.arange(3 * enc.levels).view(3, enc.levels, 1, 1) * enc.table_size
+    T, L, C = enc.table_size, enc.levels, enc.features
+    lo = (torch.arange(3)[:, None] * C * L * T + torch.arange(L)[None] * T).view(3, L, 1, 1)
     assert ((idx >= lo) & (idx < lo + enc.table_size)).all()
 
 
@@ -52,8 +53,12 @@ def test_gather_gradients() -> None:
     g = torch.Generator().manual_seed(3)
     idx = torch.randint(0, 50, (2, 3, 4, 7), generator=g, dtype=torch.int32)
     w = torch.rand(2, 3, 4, 7, generator=g, dtype=torch.float64).requires_grad_()
-    table = torch.randn(2, 50, generator=g, dtype=torch.float64).requires_grad_()
-    assert torch.autograd.gradcheck(lambda t, ww: GatherSoA.apply(t, idx, ww, True), (table, w))
+    table = torch.randn(100, generator=g, dtype=torch.float64).requires_grad_()  # 2 channels
+
+    def fn(t: torch.Tensor, ww: torch.Tensor) -> torch.Tensor:
+        return GatherSoA.apply(t, idx, ww, True, None, 2, 50)
+
+    assert torch.autograd.gradcheck(fn, (table, w))
 
 
 @pytest.mark.parametrize("kind", ["permutohedral", "hashgrid"])
@@ -89,7 +94,7 @@ def test_compiled_path_matches_eager() -> None:
     """The compiled index maths and gather (when torch.compile works here) equal eager."""
     g = torch.Generator().manual_seed(5)
     eager = make_encoding(EncodingConfig(compile="off", levels=4))
-    compiled = make_encoding(EncodingConfig(compile="auto", levels=4))
+    compiled = make_encoding(EncodingConfig(compile="auto", levels=4, compile_background=False))
     u = torch.rand(2, 64, 3, generator=g)
     shift = eager.shift_init(2, g)
     table = torch.randn(2, eager.features, eager.levels, eager.table_size, generator=g)

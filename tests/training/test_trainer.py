@@ -141,3 +141,15 @@ def test_batch_is_padded_to_fixed_shapes(keyframes) -> None:
     report = trainer.step_on(batch)
     assert report.touched_field_ids == (int(keep),)
     assert int(bank.iterations[keep]) == 1
+
+
+def test_choose_fields_prefers_observed_and_replaces_invisible() -> None:
+    from ngm_service.training.sampling import choose_fields
+
+    cand = torch.tensor([10, 11, 12, 13, 20, 21, 22, 23])  # 4 observed candidates, then others
+    visible = torch.tensor([False, True, True, True, True, False, True, True])
+    out = choose_fields(cand, 4, 2, visible, 4)
+    assert out.tolist() == [11, 12, 20, 22]
+    # Not enough visible non-observed fields: observed ones fill the batch.
+    visible = torch.tensor([True, True, True, True, False, False, False, True])
+    assert choose_fields(cand, 4, 2, visible, 4).tolist() == [10, 11, 12, 23]
