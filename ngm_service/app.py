@@ -99,7 +99,11 @@ def start_service(settings: NgmSettings, *, session: Any = None) -> RunningServi
     engine.start()
     tc = settings.transport
     owns = session is None
-    session = open_service_session(tc) if session is None else session
+    try:
+        session = open_service_session(tc) if session is None else session
+    except BaseException:
+        engine.stop()
+        raise
     locators = (bound_locators(session) if tc.mode == "router" else []) or list(
         tc.listen if tc.mode == "router" else tc.connect
     )

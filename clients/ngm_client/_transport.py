@@ -22,12 +22,58 @@ PRIORITY_BULK = zenoh.Priority.DATA_LOW
 """Mesh, render, save: big replies that must not delay queries."""
 
 
-def client_config(endpoints: Sequence[str], connect_timeout_s: float) -> zenoh.Config:
+def security_settings(
+    *,
+    user: str | None = None,
+    password: str | None = None,
+    root_ca_certificate: str | None = None,
+    connect_certificate: str | None = None,
+    connect_private_key: str | None = None,
+) -> dict[str, Any]:
+    """Zenoh keys for user/password authentication and TLS (docs/deployment.md).
+
+    Args:
+        user: ``usrpwd`` user (with ``password``).
+        password: Its password.
+        root_ca_certificate: PEM file of the CA that signed the router's certificate
+            (needed for ``tls/`` endpoints).
+        connect_certificate: PEM certificate for mutual TLS (with ``connect_private_key``).
+        connect_private_key: PEM key of ``connect_certificate``.
+
+    Returns:
+        ``{zenoh key: value}``; empty when nothing is set.
+
+    Raises:
+        ValueError: ``user`` without ``password`` (or the reverse), or half a key pair.
+    """
+    if (user is None) != (password is None):
+        raise ValueError("set user and password together")
+    if (connect_certificate is None) != (connect_private_key is None):
+        raise ValueError("set connect_certificate and connect_private_key together")
+    out: dict[str, Any] = {}
+    if user is not None:
+        out["transport/auth/usrpwd/user"] = user
+        out["transport/auth/usrpwd/password"] = password
+    tls = {
+        "root_ca_certificate": root_ca_certificate,
+        "connect_certificate": connect_certificate,
+        "connect_private_key": connect_private_key,
+    }
+    for name, value in tls.items():
+        if value is not None:
+            out[f"transport/link/tls/{name}"] = str(value)
+    return out
+
+
+def client_config(
+    endpoints: Sequence[str], connect_timeout_s: float, extra: dict[str, Any] | None = None
+) -> zenoh.Config:
     """A hermetic client config: no scouting, no listening, waits for the router.
 
     Args:
         endpoints: Router endpoints, e.g. ``["tcp/127.0.0.1:7447"]``.
         connect_timeout_s: How long ``open`` waits for a router (retrying every 0.1-1 s).
+        extra: More settings, e.g. from ``security_settings``.
 
     Returns:
         The config.
@@ -46,19 +92,23 @@ def client_config(endpoints: Sequence[str], connect_timeout_s: float) -> zenoh.C
             "period_increase_factor": 2,
         },
     }
+    settings.update(extra or {})
     for key, value in settings.items():
         cfg.insert_json5(key, json.dumps(value))
     return cfg
 
 
-def open_session(endpoints: Sequence[str], connect_timeout_s: float) -> zenoh.Session:
+def open_session(
+    endpoints: Sequence[str], connect_timeout_s: float, extra: dict[str, Any] | None = None
+) -> zenoh.Session:
     """Open a client session to a router.
 
     Raises:
-        NgmUnavailable: No router answered within ``connect_timeout_s``.
+        NgmUnavailable: No router accepted the connection within ``connect_timeout_s`` (also
+            when it refused the credentials or the TLS handshake failed).
     """
     try:
-        return zenoh.open(client_config(endpoints, connect_timeout_s))
+        return zenoh.open(client_config(endpoints, connect_timeout_s, extra))
     except zenoh.ZError as exc:
         raise NgmUnavailable(f"cannot reach a Zenoh router at {list(endpoints)}: {exc}") from None
 

@@ -95,21 +95,34 @@ class NgmClient:
         map_id: str = "default",
         *,
         connect_timeout_s: float = 10.0,
+        user: str | None = None,
+        password: str | None = None,
+        root_ca_certificate: str | None = None,
+        connect_certificate: str | None = None,
+        connect_private_key: str | None = None,
         **kwargs: Any,
     ) -> NgmClient:
         """Connect to a Zenoh router (waiting for it) or wrap an existing session.
 
         Args:
-            endpoint: Router endpoint(s) such as ``"tcp/127.0.0.1:7447"``, or a session.
+            endpoint: Router endpoint(s) such as ``"tcp/127.0.0.1:7447"`` (``"tls/host:port"``
+                for TLS), or a session.
             map_id: Map to talk to.
             connect_timeout_s: How long to wait for the router to accept the connection.
+            user: Zenoh user/password authentication: the user (with ``password``).
+            password: Its password.
+            root_ca_certificate: PEM file of the CA of the router's TLS certificate.
+            connect_certificate: PEM client certificate for mutual TLS.
+            connect_private_key: Its PEM private key.
             **kwargs: ``timeout_s``, ``ingest_retries``, ``backoff_s`` (see the class).
 
         Returns:
             The client; close it (or use it as a context manager) when done.
 
         Raises:
-            NgmUnavailable: No router accepted the connection in time.
+            NgmUnavailable: No router accepted the connection in time (also: credentials or
+                TLS certificate refused).
+            NgmInvalidRequest: Inconsistent credentials (user without password, ...).
 
         Example:
             >>> ngm = NgmClient.connect("tcp/127.0.0.1:7447", map_id="lab")  # doctest: +SKIP
@@ -117,7 +130,17 @@ class NgmClient:
         if isinstance(endpoint, zenoh.Session):
             return cls(endpoint, map_id, **kwargs)
         endpoints = [endpoint] if isinstance(endpoint, str) else list(endpoint)
-        session = zt.open_session(endpoints, connect_timeout_s)
+        try:
+            security = zt.security_settings(
+                user=user,
+                password=password,
+                root_ca_certificate=root_ca_certificate,
+                connect_certificate=connect_certificate,
+                connect_private_key=connect_private_key,
+            )
+        except ValueError as exc:
+            raise NgmInvalidRequest(str(exc)) from None
+        session = zt.open_session(endpoints, connect_timeout_s, security)
         return cls(session, map_id, owns_session=True, **kwargs)
 
     def close(self) -> None:

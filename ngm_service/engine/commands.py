@@ -158,6 +158,7 @@ class EngineStatus:
         iterations_per_s: Training steps per second over the last few seconds.
         uptime_s: Seconds since the engine started.
         training: Whether the worker trained within the last second.
+        warnings: Operator warnings (e.g. device memory nearly full: keyframes refused).
     """
 
     map: MapStatus
@@ -167,6 +168,32 @@ class EngineStatus:
     iterations_per_s: float
     uptime_s: float
     training: bool
+    warnings: tuple[str, ...] = ()
+
+
+def device_memory_mb(device: str) -> tuple[float, float] | None:
+    """(used, total) memory of a device in MB: GPU memory on cuda, RAM on cpu.
+
+    Args:
+        device: ``cpu``, ``cuda`` or ``cuda:N``.
+
+    Returns:
+        The pair, or None when it cannot be read.
+    """
+    try:
+        if device.startswith("cuda"):
+            import torch
+
+            free, total = torch.cuda.mem_get_info(torch.device(device))
+            return (total - free) / 2**20, total / 2**20
+        info: dict[str, float] = {}
+        with open("/proc/meminfo") as f:
+            for line in f:
+                name, value = line.split(":", 1)
+                info[name] = float(value.split()[0]) / 1024
+        return info["MemTotal"] - info["MemAvailable"], info["MemTotal"]
+    except (OSError, KeyError, ValueError, RuntimeError, IndexError):
+        return None
 
 
 @dataclass(frozen=True)

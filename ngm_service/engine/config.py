@@ -47,3 +47,6 @@ class EngineConfig(BaseModel):
     before it is acknowledged, and replay the log tail after the newest checkpoint at start."""
     checkpoint_on_shutdown: bool = True
     """Write a checkpoint on a clean shutdown when a data dir is set."""
+    memory_high_water: float = Field(0.92, gt=0.0, le=1.0)
+    """Fraction of the device's memory (GPU memory on cuda, RAM on cpu) in use at which new
+    keyframes are refused with BUSY and status carries a warning, instead of running out."""

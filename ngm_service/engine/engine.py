@@ -110,6 +110,7 @@ class MappingEngine:
         self._lock = threading.Lock()
         self._in_flight: dict[tuple[str, int], Future[Any]] = {}
         self._accepted: set[tuple[str, int]] = set()
+        self._graph_seq: int | None = None  # newest graph seq accepted or applied
         self._journal = _Journal.open(data_dir) if data_dir is not None and cfg.journal else None
 
     # ---- lifecycle ------------------------------------------------------------------------
@@ -175,7 +176,8 @@ class MappingEngine:
             The command's future, or the future of an identical ingest already in flight.
 
         Raises:
-            Overloaded: The command's queue is full.
+            Overloaded: The command's queue is full, or (keyframes) device memory is above
+                ``memory_high_water``.
             NotReady: The engine is not running (not started, or shutting down).
         """
         if not self.running:
@@ -183,11 +185,16 @@ class MappingEngine:
         if isinstance(cmd, SetFramePose):
             self._lanes.put_frame(cmd)
             return cmd.future
+        warning = self._worker.memory_warning
+        if warning is not None and isinstance(cmd, IngestKeyframe):
+            raise Overloaded(warning)  # BUSY now rather than out of memory later
         key = ingest_key(cmd)
         if cmd.lane is not Lane.INGEST:
             self._enqueue(cmd)
             return cmd.future
         with self._lock:
+            if key is not None and self._is_stale(key):
+                return _resolved(Accepted(key[1], True))  # neither logged nor queued again
             if key is not None and self._acks_on_accept():
                 return self._accept(cmd, key)
             if key is not None and key in self._in_flight:
@@ -196,10 +203,22 @@ class MappingEngine:
             self._enqueue(cmd)
             if isinstance(cmd, ResetMap):
                 self._accepted.clear()
+                self._graph_seq = None
             if key is not None:
                 self._in_flight[key] = cmd.future
-                cmd.future.add_done_callback(lambda _f, k=key: self._forget(k))
+                cmd.future.add_done_callback(lambda f, k=key: self._settle(k, f))
         return cmd.future
+
+    def _is_stale(self, key: tuple[str, int]) -> bool:
+        """An id already stored, or a graph seq not newer than one accepted (caller locks)."""
+        if key[0] == "graph" and self._graph_seq is not None and key[1] <= self._graph_seq:
+            return True
+        return key in self._accepted and not self._acks_on_accept()
+
+    def _mark(self, key: tuple[str, int]) -> None:
+        self._accepted.add(key)
+        if key[0] == "graph":
+            self._graph_seq = max(key[1], -1 if self._graph_seq is None else self._graph_seq)
 
     def _enqueue(self, cmd: Command) -> None:
         try:
@@ -225,7 +244,7 @@ class MappingEngine:
         if not duplicate:
             self._log(cmd)
             self._enqueue(cmd)
-            self._accepted.add(key)
+            self._mark(key)
             cmd.future.add_done_callback(log_failed_ingest)
         done: Future[Any] = Future()
         done.set_result(Accepted(key[1], duplicate))
@@ -282,9 +301,11 @@ class MappingEngine:
         """Training steps run so far (any thread; read without a lock)."""
         return self._worker.iterations
 
-    def _forget(self, key: tuple[str, int]) -> None:
+    def _settle(self, key: tuple[str, int], fut: Future[Any]) -> None:
         with self._lock:
             self._in_flight.pop(key, None)
+            if not fut.cancelled() and fut.exception() is None:
+                self._mark(key)  # stored: a resend is a duplicate, never logged twice
 
     # ---- checkpoints ----------------------------------------------------------------------
 
@@ -319,12 +340,15 @@ class MappingEngine:
         for record in state.tail_records:
             if record.kind == "keyframe":
                 mapper.add_keyframe(record.value)
-                self._accepted.add(("keyframe", record.value.keyframe_id))
+                self._mark(("keyframe", record.value.keyframe_id))
             else:
                 mapper.apply_graph_update(record.value)
-                self._accepted.add(("graph", record.value.seq))
+                self._mark(("graph", record.value.seq))
             self._worker.mark_has_data()
         self._worker.version = mapper.map_version
+        seq = mapper.status().last_graph_seq
+        if seq is not None:
+            self._mark(("graph", int(seq)))
         logger.info(
             "recovered %s + %d logged records from %s",
             "a checkpoint" if state.checkpoint_state is not None else "no checkpoint",
@@ -348,6 +372,12 @@ class MappingEngine:
             schema_version=CHECKPOINT_SCHEMA,
         )
         return str(path)
+
+
+def _resolved(result: Any) -> Future[Any]:
+    fut: Future[Any] = Future()
+    fut.set_result(result)
+    return fut
 
 
 class _Journal:

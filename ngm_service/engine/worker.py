@@ -47,6 +47,7 @@ from ngm_service.engine.commands import (
     ResetMap,
     SaveMap,
     SetFramePose,
+    device_memory_mb,
 )
 from ngm_service.engine.config import EngineConfig
 
@@ -107,6 +108,8 @@ class Worker:
         self.version = mapper.map_version
         self._last_query_s = float("-inf")
         self.started_perf_s = time.perf_counter()
+        self.memory_warning: str | None = None
+        """Set while device memory is above ``memory_high_water`` (read by any thread)."""
 
     def mark_has_data(self) -> None:
         """Allow training before the first keyframe (after a checkpoint was loaded)."""
@@ -121,6 +124,7 @@ class Worker:
             stop: Ends the loop at the next turn.
             drain: Stop training; return when every queue is empty.
         """
+        self.check_memory()
         while not stop.is_set():
             self._lanes.wake.clear()
             busy = self.turn(train=not drain.is_set())
@@ -144,7 +148,7 @@ class Worker:
             self._last_query_s = time.perf_counter()
         if self._slow_unit():
             return True
-        if self._lockstep is None and self._ingest_one():
+        if self._lockstep is None and not self._training_overdue(train) and self._ingest_one():
             return True
         if self._lockstep is not None and not train:
             self._finish_lockstep()
@@ -152,6 +156,14 @@ class Worker:
         if not train or self._holding_for_queries():
             return busy
         return self._train_one()
+
+    def _training_overdue(self, train: bool) -> bool:
+        """Continuous mode: training has waited ``max_train_gap_s`` behind a busy ingest lane
+        (without this, ingest arriving faster than it is applied would starve training)."""
+        if not train or not self._has_data or self._cfg.mode != "continuous":
+            return False
+        last_step = self.step_times[-1] if self.step_times else self.started_perf_s
+        return time.perf_counter() - last_step >= self._cfg.max_train_gap_s
 
     def _holding_for_queries(self) -> bool:
         """Query grace: right after a query, wait for the next one instead of training, unless
@@ -172,14 +184,17 @@ class Worker:
     # ---- lanes ----------------------------------------------------------------------------
 
     def _serve_fast(self) -> bool:
+        """Serve the queries queued now (not those arriving meanwhile: under a continuous
+        stream of queries the turn must end so that ingest and training get their share)."""
         served = False
-        while True:
+        for _ in range(max(1, self._lanes.fast.qsize())):
             try:
                 cmd = self._lanes.fast.get_nowait()
             except queue.Empty:
                 return served
             served = True
             self._execute(cmd, self._run_fast)
+        return served
 
     def _slow_unit(self) -> bool:
         if self._slow is None:
@@ -270,7 +285,9 @@ class Worker:
         recent = [t for t in self.step_times if now - t <= 5.0]
         span = now - recent[0] if len(recent) > 1 else 0.0
         rate = (len(recent) - 1) / span if span > 0 else 0.0
+        self.check_memory()
         return EngineStatus(
+            warnings=() if self.memory_warning is None else (self.memory_warning,),
             map=self.mapper.status(),
             device=self.device,
             mode=self._cfg.mode,
@@ -299,13 +316,27 @@ class Worker:
             return self._save(self.mapper.state_dict())
         if isinstance(cmd, ResetMap):
             self.mapper.reset()
+            self.check_memory()
             self._has_data = False
             self._emit("reset")
             return None
         raise TypeError(f"not an ingest command: {type(cmd).__name__}")
 
+    def check_memory(self) -> None:
+        """Refresh ``memory_warning``: set while the device is above its high-water mark."""
+        mem = device_memory_mb(self.device)
+        if mem is None or mem[1] <= 0 or mem[0] / mem[1] < self._cfg.memory_high_water:
+            self.memory_warning = None
+            return
+        bank = self.mapper.status().field_bank_mb
+        self.memory_warning = (
+            f"device memory {mem[0]:.0f} of {mem[1]:.0f} MB in use (field bank {bank:.0f} MB, "
+            f"high water {self._cfg.memory_high_water:.0%}): new keyframes are refused (BUSY)"
+        )
+
     def _ingest_keyframe(self, cmd: IngestKeyframe) -> Any:
         result = self.mapper.add_keyframe(cmd.keyframe)
+        self.check_memory()
         if result.duplicate:
             return result
         self._has_data = True

@@ -4,7 +4,9 @@ from __future__ import annotations
 
 from typing import Literal
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, model_validator
+
+from ngm_service.transport.security import AuthConfig, TlsConfig
 
 
 class TransportConfig(BaseModel):
@@ -30,3 +32,17 @@ class TransportConfig(BaseModel):
     """Bound of every FifoChannel handler."""
     ingest_timeout_s: float = Field(30.0, gt=0)
     """Longest engine wait of an ingest or admin request, s (lockstep acks wait for training)."""
+    tls: TlsConfig | None = None
+    """TLS of the links (use ``tls/`` endpoints); None: plain TCP (docs/deployment.md)."""
+    auth: AuthConfig | None = None
+    """Zenoh user/password authentication; None: none (loopback-only default)."""
+
+    @model_validator(mode="after")
+    def _tls_endpoints(self) -> TransportConfig:
+        endpoints = [*self.listen, *self.connect]
+        if any(ep.startswith("tls/") for ep in endpoints) and self.tls is None:
+            raise ValueError("tls/ endpoints need transport.tls")
+        listens_tls = self.mode == "router" and any(ep.startswith("tls/") for ep in self.listen)
+        if listens_tls and (self.tls is None or self.tls.listen_certificate is None):
+            raise ValueError("tls/ listen endpoints need tls.listen_certificate and key")
+        return self

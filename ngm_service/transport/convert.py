@@ -173,7 +173,7 @@ def status_to_wire(st: EngineStatus, **service: Any) -> StatusReply:
         memory=memory,
         uptime_s=max(0.0, st.uptime_s),
         last_graph_seq=m.last_graph_seq,
-        **service,
+        **{"warnings": list(st.warnings), **service},
     )
 
 

@@ -15,6 +15,7 @@ from typing import Any
 import zenoh
 
 from ngm_service.transport.config import TransportConfig
+from ngm_service.transport.security import check_endpoints, zenoh_settings
 
 logger = logging.getLogger(__name__)
 
@@ -80,6 +81,8 @@ def open_service_session(cfg: TransportConfig) -> zenoh.Session:
     Raises:
         ValueError: Client or peer mode without connect endpoints.
     """
+    check_endpoints(cfg.listen if cfg.mode == "router" else (), cfg.auth)
+    security = zenoh_settings(cfg.tls, cfg.auth)
     if cfg.mode == "router":
         any_port = any(ep.rsplit(":", 1)[-1] == "0" for ep in cfg.listen)
         zcfg = hermetic_config(
@@ -89,6 +92,7 @@ def open_service_session(cfg: TransportConfig) -> zenoh.Session:
             multicast_scouting=cfg.multicast_scouting,
             adminspace=any_port,
             connect_timeout_ms=-1 if cfg.connect else None,
+            extra=security,
         )
     else:
         if not cfg.connect:
@@ -98,6 +102,7 @@ def open_service_session(cfg: TransportConfig) -> zenoh.Session:
             connect=cfg.connect,
             multicast_scouting=cfg.multicast_scouting,
             connect_timeout_ms=-1,
+            extra=security,
         )
     session = zenoh.open(zcfg)
     logger.info("zenoh %s session %s open", cfg.mode, session.zid())

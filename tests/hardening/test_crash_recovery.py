@@ -1,0 +1,177 @@
+"""Crash recovery of the real service process (issue 4 items 1 and 6).
+
+``ngm-service serve --data-dir D`` runs as a subprocess in lockstep mode with 0 training
+iterations (so the map is a pure function of what was ingested). Each cycle restarts it on the
+same data dir and checks that every keyframe id and graph ``seq`` acknowledged so far is
+present (a resend of each acknowledged id is a duplicate; ``status`` counts match), then ingests
+more. Even cycles SIGKILL it at a seeded random moment *during* ingest; odd cycles SIGKILL it
+while idle right after recording the SDF at fixed probe points (after an ``admin/save`` on some
+cycles), and the next start must answer exactly the same SDF. ``NGM_CRASH_CYCLES`` (default 3)
+cycles, ``NGM_CRASH_SEED`` the seed.
+"""
+
+from __future__ import annotations
+
+import os
+import random
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+import yaml
+
+from ngm_client import NgmClient, NgmError
+
+CYCLES = int(os.environ.get("NGM_CRASH_CYCLES", "3"))
+SEED = int(os.environ.get("NGM_CRASH_SEED", "7"))
+START_TIMEOUT_S = 90.0
+CONFIG = {
+    "device": "cpu",
+    "torch_threads": 1,
+    "map": {"encoding": {"compile": "off"}},
+    "training": {"iterations_per_frame": 0, "fields_per_step": 2, "rays_per_field": 64},
+    "engine": {"status_interval_s": 60.0},
+}
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+class Server:
+    """One ``ngm-service serve`` subprocess on a fresh loopback port."""
+
+    def __init__(self, config: Path, data_dir: Path, log: Path) -> None:
+        self.endpoint = f"tcp/127.0.0.1:{_free_port()}"
+        args = ["--config", str(config), "--data-dir", str(data_dir), "--mode", "lockstep"]
+        cmd = [sys.executable, "-m", "ngm_service", "serve", *args, "--listen", self.endpoint]
+        self._log = log.open("ab")
+        self.proc = subprocess.Popen(cmd, stdout=self._log, stderr=subprocess.STDOUT)
+
+    def client(self) -> NgmClient:
+        ngm = NgmClient.connect(
+            self.endpoint, connect_timeout_s=START_TIMEOUT_S, timeout_s=20.0, ingest_retries=1
+        )
+        ngm.wait_until_ready(START_TIMEOUT_S)
+        return ngm
+
+    def kill(self) -> None:
+        self.proc.send_signal(signal.SIGKILL)
+        self.proc.wait(30)
+        self._log.close()
+
+
+class Ingest:
+    """Sends keyframes (and a graph update every 3rd) in order; records what was acknowledged."""
+
+    def __init__(self, ngm: NgmClient, frames: list[Any], acked: dict[str, set[int]]) -> None:
+        self.ngm, self.frames, self.acked = ngm, frames, acked
+
+    def run(self, ids: list[int]) -> None:
+        for kid in ids:
+            f = self.frames[kid % len(self.frames)]
+            try:
+                self.acked["maybe"].add(kid)  # logged perhaps, not acknowledged yet
+                self.ngm.add_keyframe(kid, f.rgb, f.depth_m, f.intrinsics, f.T_W_C)
+                self.acked["keyframe"].add(kid)
+                self.acked["maybe"].discard(kid)
+                if kid % 3 == 2:
+                    seq = max(self.acked["graph"] | self.acked["sent_graph"], default=0) + 1
+                    self.acked["sent_graph"].add(seq)
+                    T = f.T_W_C.copy()
+                    T[:3, 3] += 0.01
+                    self.ngm.update_graph(seq, {kid: T})
+                    self.acked["graph"].add(seq)
+            except NgmError:  # the process died under us: stop, as a front-end would
+                return
+
+
+def _verify(ngm: NgmClient, frames: list[Any], acked: dict[str, set[int]]) -> int:
+    st = ngm.status()
+    assert st.keyframes >= len(acked["keyframe"]), (st.keyframes, len(acked["keyframe"]))
+    assert st.keyframes <= len(acked["keyframe"]) + len(acked["maybe"])  # in flight at a kill
+    for kid in sorted(acked["maybe"]):  # settle them: present or not, they are stored now
+        f = frames[kid % len(frames)]
+        ngm.add_keyframe(kid, f.rgb, f.depth_m, f.intrinsics, f.T_W_C)
+        acked["keyframe"].add(kid)
+    acked["maybe"].clear()
+    if acked["graph"]:
+        assert st.last_graph_seq is not None and st.last_graph_seq >= max(acked["graph"])
+    lost = 0
+    for kid in sorted(acked["keyframe"]):
+        f = frames[kid % len(frames)]
+        ack = ngm.add_keyframe(kid, f.rgb, f.depth_m, f.intrinsics, f.T_W_C)
+        lost += not ack.duplicate
+    return lost
+
+
+@pytest.mark.timeout(120 + 60 * CYCLES)
+def test_sigkill_cycles_lose_nothing(tmp_path: Path, frames: list) -> None:
+    rng = random.Random(SEED)
+    config = tmp_path / "tiny.yaml"
+    config.write_text(yaml.safe_dump(CONFIG))
+    data_dir, log = tmp_path / "data", tmp_path / "serve.log"
+    probes = np.random.default_rng(SEED).uniform(-1, 1, (256, 3)).astype(np.float32)
+    acked: dict[str, set[int]] = {
+        "keyframe": set(),
+        "graph": set(),
+        "maybe": set(),
+        "sent_graph": set(),
+    }
+    expected_sdf: np.ndarray | None = None
+    next_id, lost, sdf_checks, mid_ingest, t0 = 0, 0, 0, 0, time.monotonic()
+    for cycle in range(CYCLES + 1):
+        server = Server(config, data_dir, log)
+        try:
+            ngm = server.client()
+            lost += _verify(ngm, frames, acked)
+            if expected_sdf is not None:
+                got = ngm.sdf(probes).sdf_m
+                np.testing.assert_array_equal(got, expected_sdf, err_msg=f"cycle {cycle}")
+                sdf_checks += 1
+                expected_sdf = None
+            if cycle == CYCLES:
+                ngm.close()
+                break
+            ingest = Ingest(ngm, frames, acked)
+            ingest.run(list(range(next_id, next_id + 3)))
+            next_id += 3
+            if cycle % 2 == 1:  # idle kill: the map must come back exactly
+                if rng.random() < 0.5:
+                    ngm.save()
+                expected_sdf = np.array(ngm.sdf(probes).sdf_m)
+            else:  # kill at a random moment during ingest
+                n = 40
+                before = len(acked["keyframe"])
+                thread = threading.Thread(
+                    target=ingest.run, args=(list(range(next_id, next_id + n)),)
+                )
+                next_id += n
+                thread.start()
+                time.sleep(rng.uniform(0.02, 0.5))
+            server.kill()
+            if cycle % 2 == 0:
+                thread.join(30)
+                assert not thread.is_alive()
+                mid_ingest += len(acked["keyframe"]) - before < n
+            ngm.close()
+        finally:
+            if server.proc.poll() is None:
+                server.kill()
+    elapsed = time.monotonic() - t0
+    print(
+        f"\ncrash recovery seed={SEED}: {CYCLES} SIGKILL cycles in {elapsed:.1f} s: "
+        f"{lost} lost of {len(acked['keyframe'])} acknowledged keyframes and "
+        f"{len(acked['graph'])} graph updates; {mid_ingest} kills mid-ingest, {sdf_checks} exact "
+        f"SDF checks after idle kills"
+    )
+    assert lost == 0
