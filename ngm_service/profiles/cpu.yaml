@@ -1,4 +1,4 @@
-# Reduced budget for a 2-core CPU (provisional; tuned by measurement in docs/profiles.md).
+# Reduced budget for a 2-core CPU, tuned by measurement on office0 (docs/profiles.md).
 device: cpu
 map:
   field_radius_m: 1.0
@@ -14,5 +14,9 @@ training:
   rays_per_field: 512
   uniform_samples: 8
   depth_samples: 16
+  learning_rate: 0.005
+queries:
+  mesh_band_factor: 1.0
+  mesh_skip_weight: 0.01
 engine:
   mode: continuous

@@ -1,0 +1,101 @@
+"""``ngm-bench``: benchmarks of the method and the service (``quality`` implemented)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+NOT_IMPLEMENTED = ("loop", "speed", "query", "scale")
+EXIT_NOT_IMPLEMENTED = 3
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """Argument parser of every subcommand."""
+    parser = argparse.ArgumentParser(prog="ngm-bench", description=__doc__)
+    sub = parser.add_subparsers(dest="command", required=True)
+    q = sub.add_parser("quality", help="map a dataset in-process, mesh it, evaluate the mesh")
+    q.add_argument(
+        "--scene",
+        required=True,
+        help="dataset spec, e.g. replica:PATH or synthetic:room?frames=60&width=160&height=120",
+    )
+    q.add_argument("--profile", default="cpu", help="settings profile (cpu, paper, ...)")
+    q.add_argument("--config", type=Path, default=None, help="extra settings YAML")
+    q.add_argument(
+        "--poses",
+        choices=("gt", "drift-closed"),
+        default="gt",
+        help="ground-truth poses, or simulated drift + loop-closure graph update",
+    )
+    q.add_argument(
+        "--max-minutes",
+        type=float,
+        default=None,
+        help="stop ingesting after this many minutes (then mesh and evaluate)",
+    )
+    q.add_argument(
+        "--keyframe-every",
+        type=int,
+        default=None,
+        help="a keyframe every N frames (default: the profile's)",
+    )
+    q.add_argument(
+        "--iterations-per-keyframe",
+        type=int,
+        default=None,
+        help="training steps after each keyframe (default: the profile's)",
+    )
+    q.add_argument("--max-frames", type=int, default=None, help="use the first N frames only")
+    q.add_argument("--voxel-size", type=float, default=None, help="mesh voxel, metres")
+    q.add_argument("--samples", type=int, default=200_000, help="surface samples per mesh")
+    q.add_argument(
+        "--final-iterations",
+        type=int,
+        default=0,
+        help="extra training steps after the last keyframe (gt poses only)",
+    )
+    q.add_argument("--device", default=None, help="auto, cpu or cuda (default: the profile's)")
+    q.add_argument("--seed", type=int, default=0)
+    q.add_argument("--json", action="store_true", help="print the record as one JSON object")
+    q.add_argument("--out", type=Path, default=None, help="folder for the mesh and the record")
+    q.add_argument(
+        "--results-dir",
+        type=Path,
+        default=None,
+        help="where <date>-quality.json is appended (default benchmarks/results)",
+    )
+    q.add_argument("--no-record", action="store_true", help="do not append to the results file")
+    q.add_argument(
+        "--save-state",
+        type=Path,
+        default=None,
+        help="torch.save the final Mapper state_dict here (for later analysis)",
+    )
+    q.add_argument("--quiet", action="store_true", help="no progress on stderr")
+    for name in NOT_IMPLEMENTED:
+        s = sub.add_parser(name, help="not implemented yet")
+        s.add_argument("rest", nargs=argparse.REMAINDER)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point of the ``ngm-bench`` console script."""
+    args = build_parser().parse_args(argv)
+    if args.command in NOT_IMPLEMENTED:
+        print(f"ngm-bench {args.command}: not implemented yet", file=sys.stderr)
+        return EXIT_NOT_IMPLEMENTED
+    from ngm_service.bench.quality import run_quality
+
+    record = run_quality(args)
+    if args.json:
+        print(json.dumps(record))
+    else:
+        keys = ("scene", "poses", "keyframes", "fields", "wall_s", "f1_5cm", "acc_cm", "comp_cm")
+        print("  ".join(f"{k}={record.get(k)}" for k in keys))
+    return 0
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

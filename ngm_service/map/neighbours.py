@@ -1,0 +1,106 @@
+"""Spatial index of field centres for k-nearest-field queries (scipy cKDTree).
+
+The tree is rebuilt lazily, only when the bank's ``version`` changed (fields added, removed or
+moved); training steps do not move centres and keep the tree.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+import torch
+
+
+class FieldIndex:
+    """k-nearest field centres of query points.
+
+    Args:
+        bank: A ``FieldBank`` (anything with ``version``, ``alive_ids()`` and ``centers_W()``).
+        field_ids: Optional fixed subset of field ids to index (e.g. trained fields only for a
+            mesh); alive fields only. None indexes every alive field.
+        workers: Threads of the kd-tree query (-1 = all cores).
+    """
+
+    def __init__(
+        self, bank: Any, field_ids: Sequence[int] | torch.Tensor | None = None, workers: int = -1
+    ) -> None:
+        self._bank = bank
+        self._subset = None if field_ids is None else torch.as_tensor(field_ids).long().cpu()
+        self._workers = workers
+        self._version: int | None = None
+        self._tree: Any = None
+        self._ids = np.empty(0, np.int64)
+        self._centers_W = np.empty((0, 3), np.float64)
+        self.rebuilds = 0
+        """How many times the tree was rebuilt (for tests and stats)."""
+
+    @property
+    def field_ids(self) -> np.ndarray:
+        """int64 [n] ids of the indexed fields (row order of the tree)."""
+        self.refresh()
+        return self._ids
+
+    @property
+    def centers_W(self) -> np.ndarray:
+        """float64 [n, 3] centres of the indexed fields, world frame."""
+        self.refresh()
+        return self._centers_W
+
+    def __len__(self) -> int:
+        return int(self.field_ids.shape[0])
+
+    def refresh(self) -> bool:
+        """Rebuild the tree when the bank changed.
+
+        Returns:
+            True when the tree was rebuilt.
+        """
+        version = int(self._bank.version)
+        if self._version == version:
+            return False
+        from scipy.spatial import cKDTree
+
+        ids = self._bank.alive_ids().detach().cpu().long()
+        if self._subset is not None:
+            ids = ids[torch.isin(ids, self._subset)]
+        centers = self._bank.centers_W()[ids.to(self._bank.centers_W().device)]
+        self._ids = ids.numpy().astype(np.int64)
+        self._centers_W = centers.detach().cpu().double().numpy().reshape(-1, 3)
+        self._tree = cKDTree(self._centers_W) if len(self._ids) else None
+        self._version = version
+        self.rebuilds += 1
+        return True
+
+    def knn(
+        self, p_W: np.ndarray | torch.Tensor, k: int, max_distance_m: float = np.inf
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """The k nearest indexed fields of every point.
+
+        Args:
+            p_W: [N, 3] query points, world frame, metres.
+            k: Number of neighbours.
+            max_distance_m: Neighbours farther than this are reported missing (speeds up the
+                search for far points).
+
+        Returns:
+            ids: int64 [N, k] field ids sorted by distance, -1 where missing.
+            dist_m: float32 [N, k] distances, +inf where missing.
+        """
+        self.refresh()
+        pts = p_W.detach().cpu().numpy() if isinstance(p_W, torch.Tensor) else np.asarray(p_W)
+        pts = pts.reshape(-1, 3)
+        n = pts.shape[0]
+        ids = np.full((n, k), -1, np.int64)
+        dist = np.full((n, k), np.inf, np.float32)
+        if self._tree is not None and n:
+            d, j = self._tree.query(
+                pts, k=k, distance_upper_bound=max_distance_m, workers=self._workers
+            )
+            d = np.asarray(d).reshape(n, k)
+            j = np.asarray(j).reshape(n, k)
+            found = j < len(self._ids)
+            ids[found] = self._ids[j[found]]
+            dist[found] = d[found]
+        return torch.from_numpy(ids), torch.from_numpy(dist)

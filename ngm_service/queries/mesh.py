@@ -1,0 +1,280 @@
+"""Mesh extraction: marching cubes over surface blocks only, welded, coloured, cached.
+
+Steps: candidate blocks = blocks intersecting the spheres of the fields trained at least
+``cfg.mesh_min_iterations`` steps (never the full bounding box); a coarse pass over them (one
+blended query for all unique coarse samples) finds near-surface cells; the fine samples in those
+cells are evaluated once each; marching cubes (scikit-image) per block; vertices are welded across
+block seams by their lattice edge; colours come from a blended colour query. Block results are
+kept in a ``MeshCache`` and recomputed only near fields that changed since the last extraction.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable, Generator
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import torch
+
+from ngm_service.core.types import MeshResult
+from ngm_service.map.neighbours import FieldIndex
+from ngm_service.queries import mesh_blocks as mb
+from ngm_service.queries.blend import blend, skip_distance_m
+from ngm_service.queries.config import QueryConfig
+from ngm_service.queries.mesh_weld import Block, crop, finish_blocks, march, weld
+
+SeenFn = Callable[[torch.Tensor, float], torch.Tensor]
+"""(p_W [N, 3], depth margin metres) -> bool [N]: some keyframe has seen the point."""
+
+
+@dataclass
+class MeshStats:
+    """What the last extraction did (for tests, logs and benchmarks)."""
+
+    candidate_blocks: int = 0
+    computed_blocks: int = 0
+    reused_blocks: int = 0
+    surface_blocks: int = 0
+    coarse_points: int = 0
+    fine_points: int = 0
+
+
+@dataclass
+class MeshCache:
+    """Per-block results of previous extractions and the fields changed since.
+
+    Call ``mark_dirty`` with every field id that was trained, added, moved or removed; the next
+    extraction recomputes only blocks within reach of those fields (old and new positions).
+    """
+
+    blocks: dict[tuple[int, int, int], Block] = field(default_factory=dict)
+    dirty: set[int] = field(default_factory=set)
+    centers_W: dict[int, np.ndarray] = field(default_factory=dict)
+    key: tuple | None = None
+    last_stats: MeshStats = field(default_factory=MeshStats)
+
+    def mark_dirty(self, field_ids: Any) -> None:
+        """Record fields whose outputs or poses changed."""
+        self.dirty.update(int(i) for i in np.asarray(field_ids).reshape(-1))
+
+    def clear(self) -> None:
+        """Forget every block (the next extraction recomputes all)."""
+        self.blocks.clear()
+        self.dirty.clear()
+        self.centers_W.clear()
+        self.key = None
+
+
+def mesh_field_ids(bank: Any, min_iterations: int) -> torch.Tensor:
+    """Alive fields trained at least ``min_iterations`` steps."""
+    ids = bank.alive_ids().long()
+    if min_iterations > 0:
+        ids = ids[bank.iterations[ids.to(bank.iterations.device)].cpu() >= min_iterations]
+    return ids.cpu()
+
+
+def extract_mesh(
+    bank: Any,
+    index: FieldIndex | None,
+    cfg: QueryConfig,
+    *,
+    voxel_size_m: float | None = None,
+    bounds: np.ndarray | None = None,
+    cache: MeshCache | None = None,
+    seen_fn: SeenFn | None = None,
+) -> MeshResult:
+    """Extract the zero level set of the blended SDF as a welded, coloured triangle mesh.
+
+    Args:
+        bank: The field bank.
+        index: Ignored for the geometry (a subset index of trained fields is built); kept for
+            the contract's signature.
+        cfg: Query settings (block size, coarse factor, min iterations).
+        voxel_size_m: Marching-cubes voxel (default ``cfg.mesh_voxel_size_m``).
+        bounds: Optional [2, 3] (min, max) world region; faces outside are dropped.
+        cache: Block cache reused between extractions (stats land in ``cache.last_stats``).
+        seen_fn: Optional visibility test; space no keyframe has seen counts as unobserved
+            (coarse samples, and every vertex of a kept face).
+
+    Returns:
+        The mesh in world coordinates (float32 vertices, int32 faces, uint8 colours).
+    """
+    del index
+    steps = extract_mesh_steps(
+        bank, cfg, voxel_size_m=voxel_size_m, bounds=bounds, cache=cache, seen_fn=seen_fn
+    )
+    while True:
+        try:
+            next(steps)
+        except StopIteration as done:
+            return done.value
+
+
+def extract_mesh_steps(
+    bank: Any,
+    cfg: QueryConfig,
+    *,
+    voxel_size_m: float | None = None,
+    bounds: np.ndarray | None = None,
+    cache: MeshCache | None = None,
+    seen_fn: SeenFn | None = None,
+) -> Generator[None, None, MeshResult]:
+    """:func:`extract_mesh` as a generator that yields after every ``cfg.mesh_blocks_per_step``
+    blocks (the engine serves fast queries in between) and returns the ``MeshResult``.
+
+    Fields marked dirty while it runs stay dirty for the next extraction.
+    """
+    t0 = time.perf_counter()
+    voxel = float(voxel_size_m or cfg.mesh_voxel_size_m)
+    cache = cache if cache is not None else MeshCache()
+    box = None if bounds is None else np.asarray(bounds, np.float64).reshape(2, 3)
+    cfg = cfg.model_copy(update={"skip_weight": cfg.mesh_skip_weight})
+    grid = mb.make_grid(
+        voxel, cfg.mesh_block_cells, cfg.mesh_coarse_factor, bank.truncation_m, cfg.mesh_band_factor
+    )
+    sub_index = FieldIndex(bank, mesh_field_ids(bank, cfg.mesh_min_iterations))
+    centers = {int(i): c for i, c in zip(sub_index.field_ids, sub_index.centers_W, strict=True)}
+    blocks = mb.candidate_blocks(grid, sub_index.centers_W, bank.radius_m, box)
+    dirty, cache.dirty = cache.dirty, set()
+    todo = _blocks_to_compute(cache, dirty, grid, blocks, centers, bank, cfg, box, seen_fn)
+    stats = MeshStats(candidate_blocks=len(blocks), computed_blocks=int(todo.sum()))
+    stats.reused_blocks = stats.candidate_blocks - stats.computed_blocks
+    keys = [tuple(int(v) for v in b) for b in blocks]
+    kept = {k: cache.blocks[k] for k, t in zip(keys, todo, strict=True) if not t}
+    compute = blocks[todo]
+    for start in range(0, len(compute), cfg.mesh_blocks_per_step):
+        batch = compute[start : start + cfg.mesh_blocks_per_step]
+        kept.update(_compute_blocks(bank, sub_index, cfg, grid, batch, stats, seen_fn))
+        if start + cfg.mesh_blocks_per_step < len(compute):
+            yield
+    cache.blocks, cache.centers_W, cache.last_stats = kept, centers, stats
+    verts_idx, faces, colors = weld([kept[k] for k in keys])
+    vertices_W = verts_idx * voxel
+    if box is not None:
+        vertices_W, faces, colors = crop(vertices_W, faces, colors, box)
+    stats.surface_blocks = sum(1 for k in keys if len(kept[k].faces))
+    return MeshResult(
+        vertices_W=vertices_W.astype(np.float32),
+        faces=faces.astype(np.int32),
+        colors=colors,
+        extract_s=time.perf_counter() - t0,
+    )
+
+
+def _blocks_to_compute(
+    cache: MeshCache,
+    dirty: set[int],
+    grid: mb.Grid,
+    blocks: np.ndarray,
+    centers: dict[int, np.ndarray],
+    bank: Any,
+    cfg: QueryConfig,
+    box: np.ndarray | None,
+    seen_fn: SeenFn | None,
+) -> np.ndarray:
+    """bool [m]: blocks not cached or within reach of a changed field."""
+    key = (
+        grid,
+        None if box is None else box.tobytes(),
+        cfg.mesh_min_iterations,
+        cfg.knn,
+        cfg.distance_factor,
+        float(bank.radius_m),
+        float(bank.truncation_m),
+        seen_fn is not None,
+    )
+    if cache.key != key:
+        cache.clear()
+        cache.key = key
+    todo = np.array([tuple(int(v) for v in b) not in cache.blocks for b in blocks], bool)
+    changed = dirty | (set(centers) ^ set(cache.centers_W))
+    changed |= {
+        i
+        for i, c in centers.items()
+        if i in cache.centers_W and not np.array_equal(c, cache.centers_W[i])
+    }
+    pts = [cache.centers_W[i] for i in changed if i in cache.centers_W]
+    pts += [centers[i] for i in changed if i in centers]
+    if pts and len(blocks):
+        reach = float(bank.radius_m) + skip_distance_m(cfg)
+        todo |= mb.blocks_near(grid, blocks, np.asarray(pts, np.float64), reach)
+    return todo
+
+
+def _query_unique(
+    bank: Any,
+    index: FieldIndex,
+    cfg: QueryConfig,
+    idx: np.ndarray,
+    spacing_m: float,
+    seen: Callable[[torch.Tensor], torch.Tensor] | None = None,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """SDF (metres, NaN = unobserved) at unique lattice indices: (unique idx, sdf, inverse)."""
+    lo = idx.min(0)
+    extent = idx.max(0) - lo + 1
+    flat, inverse = np.unique(mb.encode(idx, lo, extent), return_inverse=True)
+    uniq = np.stack(np.unravel_index(flat, tuple(int(e) for e in extent)), 1) + lo
+    p_W = torch.from_numpy((uniq * spacing_m).astype(np.float32))
+    s = np.full(len(uniq), np.nan, np.float32)  # NaN = unobserved: no surface there
+    keep = np.ones(len(uniq), bool) if seen is None else seen(p_W).cpu().numpy()
+    out = blend(bank, index, p_W[torch.from_numpy(keep)], cfg)
+    vals = out.s.cpu().numpy() * float(bank.truncation_m)
+    vals[~out.observed.cpu().numpy()] = np.nan  # outside every field
+    s[keep] = vals
+    return uniq, s.astype(np.float32), inverse.reshape(-1)
+
+
+def _compute_blocks(
+    bank: Any,
+    index: FieldIndex,
+    cfg: QueryConfig,
+    grid: mb.Grid,
+    blocks: np.ndarray,
+    stats: MeshStats,
+    seen_fn: SeenFn | None = None,
+) -> dict[tuple[int, int, int], Block]:
+    """Coarse pass, fine evaluation and marching cubes of the given blocks."""
+    n = grid.cells + 1
+    out: dict[tuple[int, int, int], Block] = {}
+    if len(blocks) == 0:
+        return out
+    nc3 = grid.coarse_per_block + 3
+    if grid.factor > 1:
+        cidx = np.concatenate([mb.coarse_indices(grid, b) for b in blocks])
+        margin = float(bank.truncation_m) + grid.factor * grid.voxel_m * 0.87
+        seen = None if seen_fn is None else (lambda p: seen_fn(p, margin))
+        _, csdf, cinv = _query_unique(bank, index, cfg, cidx, grid.factor * grid.voxel_m, seen)
+        stats.coarse_points += len(csdf)
+        coarse = csdf[cinv].reshape(len(blocks), nc3, nc3, nc3)
+    plans, fidx = [], []
+    for j, b in enumerate(blocks):
+        if grid.factor > 1:
+            needed, volume = mb.fine_plan(grid, coarse[j])
+        else:
+            needed, volume = np.ones((n, n, n), bool), np.zeros((n, n, n), np.float32)
+        local = np.argwhere(needed)
+        plans.append((volume, local))
+        fidx.append(mb.fine_indices(grid, b, local))
+    allf = np.concatenate(fidx) if fidx else np.empty((0, 3), np.int64)
+    fvals = np.empty(0, np.float32)
+    if len(allf):
+        _, fsdf, finv = _query_unique(bank, index, cfg, allf, grid.voxel_m)
+        stats.fine_points += len(fsdf)
+        fvals = fsdf[finv]
+    start = 0
+    for b, (volume, local) in zip(blocks, plans, strict=True):
+        vals = fvals[start : start + len(local)]
+        start += len(local)
+        volume[local[:, 0], local[:, 1], local[:, 2]] = vals
+        out[tuple(int(v) for v in b)] = march(volume, b, grid)
+    finish_blocks(bank, index, cfg, grid, out, seen_fn)
+    return out
+
+
+def mesh_to_bytes(mesh: MeshResult, fmt: str = "ply") -> bytes:
+    """Serialise a mesh as binary PLY or GLB (see ``mesh_weld.mesh_to_bytes``)."""
+    from ngm_service.queries.mesh_weld import mesh_to_bytes as _to_bytes
+
+    return _to_bytes(mesh, fmt)

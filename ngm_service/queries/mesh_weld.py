@@ -1,0 +1,140 @@
+"""Per-block marching cubes and colours, unseen-face removal, welding across seams, export."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import torch
+
+from ngm_service.core.types import MeshResult
+from ngm_service.map.neighbours import FieldIndex
+from ngm_service.queries import mesh_blocks as mb
+from ngm_service.queries.blend import blend
+from ngm_service.queries.config import QueryConfig
+from ngm_service.queries.sdf import to_uint8
+
+
+@dataclass
+class Block:
+    """Triangles of one block in global fine-lattice coordinates."""
+
+    verts_idx: np.ndarray  # float64 [V, 3] global fine-lattice coordinates
+    faces: np.ndarray  # int64 [F, 3]
+    colors: np.ndarray  # uint8 [V, 3]
+
+
+def march(volume: np.ndarray, block: np.ndarray, grid: mb.Grid) -> Block:
+    """Marching cubes of one block volume (SDF metres, NaN = unobserved) in lattice coordinates.
+
+    Cubes with an unobserved corner make no triangles (no spurious surface at sphere borders).
+    """
+    empty = Block(np.empty((0, 3)), np.empty((0, 3), np.int64), np.empty((0, 3), np.uint8))
+    observed = np.isfinite(volume)
+    if not observed.any() or not (np.nanmin(volume) < 0.0 < np.nanmax(volume)):
+        return empty
+    from skimage.measure import marching_cubes
+
+    filled = np.where(observed, volume, np.float32(1.0))
+    try:
+        verts, faces, _n, _v = marching_cubes(
+            filled, level=0.0, gradient_direction="descent", mask=observed
+        )
+    except RuntimeError:  # no crossing inside the observed cubes
+        return empty
+    if len(faces) == 0:
+        return empty
+    verts_idx = verts.astype(np.float64) + block[None, :].astype(np.float64) * grid.cells
+    return Block(verts_idx, faces.astype(np.int64), np.empty((len(verts), 3), np.uint8))
+
+
+def finish_blocks(
+    bank: Any,
+    index: FieldIndex,
+    cfg: QueryConfig,
+    grid: mb.Grid,
+    out: dict,
+    seen_fn: Callable[[torch.Tensor, float], torch.Tensor] | None,
+) -> None:
+    """Blended colour of every new vertex (one query); faces with an unseen vertex dropped."""
+    parts = [b for b in out.values() if len(b.verts_idx)]
+    if not parts:
+        return
+    p_W = torch.from_numpy(np.concatenate([b.verts_idx for b in parts]) * grid.voxel_m).float()
+    rgb = to_uint8(blend(bank, index, p_W, cfg, with_color=True).rgb)
+    seen = None if seen_fn is None else seen_fn(p_W, float(bank.truncation_m)).cpu().numpy()
+    start = 0
+    for b in parts:
+        n = len(b.verts_idx)
+        b.colors = rgb[start : start + n]
+        if seen is not None:
+            drop_unseen(b, seen[start : start + n])
+        start += n
+
+
+def drop_unseen(block: Block, seen: np.ndarray) -> None:
+    """Keep the faces whose three vertices were seen, and the vertices they use."""
+    faces = block.faces[seen[block.faces].all(1)]
+    used = np.zeros(len(block.verts_idx), bool)
+    used[faces.reshape(-1)] = True
+    remap = np.cumsum(used) - 1
+    block.verts_idx, block.colors = block.verts_idx[used], block.colors[used]
+    block.faces = remap[faces]
+
+
+def _edge_keys(verts_idx: np.ndarray) -> np.ndarray:
+    """[V, 4] int64 key of the lattice edge (or lattice point) each vertex lies on."""
+    near = np.round(verts_idx)
+    is_int = np.abs(verts_idx - near) < 1e-4
+    base = np.where(is_int, near, np.floor(verts_idx)).astype(np.int64)
+    code = (~is_int).astype(np.int64) @ np.array([1, 2, 4], np.int64)
+    return np.concatenate([base, code[:, None]], 1)
+
+
+def weld(blocks: list[Block]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Concatenate block meshes and merge vertices that lie on the same lattice edge."""
+    blocks = [b for b in blocks if len(b.faces)]
+    if not blocks:
+        return np.empty((0, 3)), np.empty((0, 3), np.int64), np.empty((0, 3), np.uint8)
+    offsets = np.cumsum([0] + [len(b.verts_idx) for b in blocks])
+    verts = np.concatenate([b.verts_idx for b in blocks])
+    faces = np.concatenate([b.faces + o for b, o in zip(blocks, offsets[:-1], strict=True)])
+    colors = np.concatenate([b.colors for b in blocks])
+    keys = _edge_keys(verts)
+    lo = keys[:, :3].min(0)
+    extent = keys[:, :3].max(0) - lo + 1
+    flat = mb.encode(keys[:, :3], lo, extent) * 8 + keys[:, 3]
+    _, first, inverse = np.unique(flat, return_index=True, return_inverse=True)
+    faces = inverse.reshape(-1)[faces]
+    good = (
+        (faces[:, 0] != faces[:, 1]) & (faces[:, 1] != faces[:, 2]) & (faces[:, 0] != faces[:, 2])
+    )
+    return verts[first], faces[good], colors[first]
+
+
+def crop(
+    vertices_W: np.ndarray, faces: np.ndarray, colors: np.ndarray, box: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Drop faces with a vertex outside the box and the vertices no face uses."""
+    inside = np.all((vertices_W >= box[0]) & (vertices_W <= box[1]), 1)
+    faces = faces[inside[faces].all(1)]
+    used = np.zeros(len(vertices_W), bool)
+    used[faces.reshape(-1)] = True
+    remap = np.cumsum(used) - 1
+    return vertices_W[used], remap[faces], colors[used]
+
+
+def mesh_to_bytes(mesh: MeshResult, fmt: str = "ply") -> bytes:
+    """Serialise a mesh as binary PLY or GLB (trimesh), vertex colours included."""
+    import trimesh
+
+    if fmt not in ("ply", "glb"):
+        raise ValueError(f"unsupported mesh format {fmt!r}; use 'ply' or 'glb'")
+    alpha = np.full((len(mesh.colors), 1), 255, np.uint8)
+    colors = np.concatenate([mesh.colors, alpha], 1) if len(mesh.colors) else None
+    tm = trimesh.Trimesh(
+        vertices=mesh.vertices_W, faces=mesh.faces, vertex_colors=colors, process=False
+    )
+    return tm.export(file_type=fmt)

@@ -1,0 +1,87 @@
+"""``ngm-bench quality`` end to end on a tiny synthetic scene (seconds, not minutes)."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from ngm_service.bench.cli import main
+
+TINY = """
+map:
+  encoding: {levels: 4, log2_table_size: 8, compile: "off"}
+training: {fields_per_step: 2, rays_per_field: 32, learning_rate: 0.01}
+queries: {mesh_block_cells: 8}
+"""
+KEYS = (
+    "scene",
+    "profile",
+    "device",
+    "frames",
+    "keyframes",
+    "fields",
+    "iterations",
+    "train_s",
+    "wall_s",
+    "points_per_s",
+    "model_mb",
+    "f1_5cm",
+    "acc_ratio_5cm",
+    "comp_ratio_5cm",
+    "acc_cm",
+    "comp_cm",
+    "mesh_s",
+)
+
+
+@pytest.mark.parametrize("poses", ["gt", "drift-closed"])
+def test_quality_prints_one_json_record_and_appends_it(tmp_path, capsys, poses):
+    cfg = tmp_path / "tiny.yaml"
+    cfg.write_text(TINY)
+    results = tmp_path / "results"
+    argv = [
+        "quality",
+        "--scene",
+        "synthetic:room?frames=8&width=40&height=30",
+        "--profile",
+        "cpu",
+        "--config",
+        str(cfg),
+        "--poses",
+        poses,
+        "--keyframe-every",
+        "3",
+        "--iterations-per-keyframe",
+        "2",
+        "--voxel-size",
+        "0.06",
+        "--samples",
+        "2000",
+        "--json",
+        "--quiet",
+        "--results-dir",
+        str(results),
+        "--out",
+        str(tmp_path / "out"),
+    ]
+    assert main(argv) == 0
+    record = json.loads(capsys.readouterr().out.strip())
+    for key in KEYS:
+        assert key in record, key
+    assert record["poses"] == poses and record["keyframes"] >= 2
+    assert record["iterations"] == 2 * record["keyframes"]
+    assert 0.0 <= record["f1_5cm"] <= 1.0
+    files = list(results.glob("*-quality.json"))
+    assert len(files) == 1
+    stored = json.loads(files[0].read_text())
+    assert isinstance(stored, list) and stored[-1]["scene"] == record["scene"]
+    assert (tmp_path / "out" / "mesh.ply").stat().st_size > 0
+    if poses == "drift-closed":
+        assert "graph_update_ms" in record
+
+
+@pytest.mark.parametrize("name", ["loop", "speed", "query", "scale"])
+def test_other_subcommands_are_not_implemented_yet(name, capsys):
+    assert main([name]) == 3
+    assert "not implemented yet" in capsys.readouterr().err
