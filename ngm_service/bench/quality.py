@@ -218,7 +218,7 @@ def run_quality(args: argparse.Namespace) -> dict[str, Any]:
     if args.save_state is not None:
         torch.save(mapper.state_dict(), args.save_state)
     voxel = args.voxel_size or settings.queries.mesh_voxel_size_m
-    warmup_s = mapper.warm_up_queries()
+    warmup_s = mapper.warm_up_queries(wait=True)
     mesh = mapper.mesh(voxel)
     log(f"mesh: {len(mesh.vertices_W)} vertices, {len(mesh.faces)} faces in {mesh.extract_s:.1f} s")
     frames_used = np.arange(run.last_frame + 1)

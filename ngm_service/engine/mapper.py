@@ -117,17 +117,24 @@ class Mapper:
         self.iterations = 0
         self._warm = self.map_cfg.encoding.compile == "off"
 
-    def warm_up_queries(self) -> float:
+    def warm_up_queries(self, wait: bool = False) -> float:
         """Compile the bank's inference for the query shapes (once; no-op with compile off).
 
-        ``bank.infer`` runs compiled only for shapes compiled before, so the first query would
-        otherwise run eager. Called by the first query; returns the seconds it took.
+        ``bank.infer`` runs compiled only for shapes compiled before, so queries would otherwise
+        stay eager. The first query calls this without waiting (the compile runs in the bank's
+        background thread and queries run eager until it is ready); ``wait=True`` blocks until
+        compiled (benchmarks). Returns the seconds it took.
         """
         if self._warm:
             return 0.0
         t0 = time.perf_counter()
         for rows, n in query_shapes(self.query_cfg):
-            self.bank.warm_up(rows, n)
+            if wait:
+                self.bank.warm_up(rows, n)
+            else:
+                ids = torch.zeros(rows, dtype=torch.long, device=self.bank.device)
+                p_W = torch.zeros(rows, n, 3, device=self.bank.device)
+                self.bank.infer(ids, p_W, compile_new_shapes=True)
         self._warm = True
         return time.perf_counter() - t0
 
