@@ -7,7 +7,7 @@ import json
 import sys
 from pathlib import Path
 
-NOT_IMPLEMENTED = ("loop", "speed", "query", "scale")
+NOT_IMPLEMENTED = ("loop", "speed", "scale")
 EXIT_NOT_IMPLEMENTED = 3
 
 
@@ -74,6 +74,12 @@ def build_parser() -> argparse.ArgumentParser:
         help="torch.save the final Mapper state_dict here (for later analysis)",
     )
     q.add_argument("--quiet", action="store_true", help="no progress on stderr")
+    qq = sub.add_parser("query", help="ingest and SDF latency of a running service over Zenoh")
+    qq.add_argument("--connect", required=True, help="Zenoh endpoint, e.g. tcp/127.0.0.1:7447")
+    qq.add_argument("--map-id", default="default")
+    qq.add_argument("--keyframes", type=int, default=300, help="640x480 keyframes sent (0: none)")
+    qq.add_argument("--json", action="store_true", help="print the JSON record")
+    qq.add_argument("--no-record", action="store_true", help="do not append to benchmarks/results")
     for name in NOT_IMPLEMENTED:
         s = sub.add_parser(name, help="not implemented yet")
         s.add_argument("rest", nargs=argparse.REMAINDER)
@@ -86,6 +92,8 @@ def main(argv: list[str] | None = None) -> int:
     if args.command in NOT_IMPLEMENTED:
         print(f"ngm-bench {args.command}: not implemented yet", file=sys.stderr)
         return EXIT_NOT_IMPLEMENTED
+    if args.command == "query":
+        return _query(args)
     from ngm_service.bench.quality import run_quality
 
     record = run_quality(args)
@@ -94,6 +102,18 @@ def main(argv: list[str] | None = None) -> int:
     else:
         keys = ("scene", "poses", "keyframes", "fields", "wall_s", "f1_5cm", "acc_cm", "comp_cm")
         print("  ".join(f"{k}={record.get(k)}" for k in keys))
+    return 0
+
+
+def _query(args: argparse.Namespace) -> int:
+    """``ngm-bench query``: latency record of a running service."""
+    from ngm_service.bench.baselines.results import append_result
+    from ngm_service.transport.bench_query import measure_query_latency
+
+    record = measure_query_latency(args.connect, args.map_id, keyframes=args.keyframes)
+    if not args.no_record:
+        append_result("query", record)
+    print(json.dumps(record) if args.json else json.dumps(record, indent=2))
     return 0
 
 
