@@ -3,11 +3,14 @@
 The router listens on ``tcp/127.0.0.1:0`` with multicast and gossip scouting off; the port it
 bound is read from its admin space, so there is no race for a free port (notes/zenoh.md §2, §9).
 ``make_service`` starts the real service (real Mapper, engine and Zenoh server) on that router.
+Every test gets a private ``NGM_CACHE_DIR``; ``shared`` gives paths under ../shared/data or skips.
 """
 
 from __future__ import annotations
 
+import os
 from collections.abc import Callable, Iterator
+from pathlib import Path
 from typing import Any
 
 import pytest
@@ -88,3 +91,29 @@ def frames() -> list[Any]:
 
     ds = open_dataset("synthetic:room?frames=6&width=64&height=48")
     return [ds[i] for i in range(len(ds))]
+
+
+# -- data: the shared samples and a private render cache ------------------------------
+
+SHARED = Path(
+    os.environ.get("NGM_SHARED_DATA", Path(__file__).resolve().parents[2] / "shared" / "data")
+)
+
+
+@pytest.fixture(autouse=True)
+def _private_cache(tmp_path_factory: pytest.TempPathFactory, monkeypatch: pytest.MonkeyPatch):
+    """Renders and generated meshes go to a temporary cache, never to the user's."""
+    monkeypatch.setenv("NGM_CACHE_DIR", str(tmp_path_factory.mktemp("ngm-cache")))
+
+
+@pytest.fixture
+def shared() -> Callable[..., Path]:
+    """``shared("replica_office0", "office0")``: a path under ../shared/data, or skip."""
+
+    def get(*parts: str) -> Path:
+        path = SHARED.joinpath(*parts)
+        if not path.exists():
+            pytest.skip(f"shared data not available: {path}")
+        return path
+
+    return get
