@@ -78,6 +78,10 @@ def build_parser() -> argparse.ArgumentParser:
     qq.add_argument("--connect", required=True, help="Zenoh endpoint, e.g. tcp/127.0.0.1:7447")
     qq.add_argument("--map-id", default="default")
     qq.add_argument("--keyframes", type=int, default=300, help="640x480 keyframes sent (0: none)")
+    qq.add_argument(
+        "--sizes", default="1,1000,100000", help="comma-separated SDF point counts to time"
+    )
+    qq.add_argument("--repeats", type=int, default=None, help="queries per size (default 200/30)")
     qq.add_argument("--json", action="store_true", help="print the JSON record")
     qq.add_argument("--no-record", action="store_true", help="do not append to benchmarks/results")
     for name in NOT_IMPLEMENTED:
@@ -110,7 +114,11 @@ def _query(args: argparse.Namespace) -> int:
     from ngm_service.bench.baselines.results import append_result
     from ngm_service.transport.bench_query import measure_query_latency
 
-    record = measure_query_latency(args.connect, args.map_id, keyframes=args.keyframes)
+    sizes = tuple(int(n) for n in args.sizes.split(","))
+    repeats = {n: args.repeats for n in sizes} if args.repeats else None
+    record = measure_query_latency(
+        args.connect, args.map_id, sizes=sizes, repeats=repeats, keyframes=args.keyframes
+    )
     if not args.no_record:
         append_result("query", record)
     print(json.dumps(record) if args.json else json.dumps(record, indent=2))

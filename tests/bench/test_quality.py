@@ -81,7 +81,21 @@ def test_quality_prints_one_json_record_and_appends_it(tmp_path, capsys, poses):
         assert "graph_update_ms" in record
 
 
-@pytest.mark.parametrize("name", ["loop", "speed", "query", "scale"])
+@pytest.mark.parametrize("name", ["loop", "speed", "scale"])
 def test_other_subcommands_are_not_implemented_yet(name, capsys):
     assert main([name]) == 3
     assert "not implemented yet" in capsys.readouterr().err
+
+
+def test_query_measures_a_running_service(make_service, zrouter, capsys, tmp_path, monkeypatch):
+    make_service()
+    monkeypatch.chdir(tmp_path)  # the record goes to ./benchmarks/results of this run
+    code = main(
+        ["query", "--connect", zrouter, "--keyframes", "3", "--sizes", "1,10", "--repeats", "3"]
+    )
+    assert code == 0
+    record = json.loads(capsys.readouterr().out)
+    assert record["ingest_640x480"]["back_to_back"]["acked"] == 3
+    assert set(record["sdf"]) == {"1", "10"}
+    assert record["sdf"]["10"]["timeouts"] == 0
+    assert list((tmp_path / "benchmarks" / "results").glob("*-query.json"))
