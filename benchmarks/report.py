@@ -214,8 +214,20 @@ def section_generic(title: str, kind: str, res: dict[str, list[Record]], hint: s
 def section_query(res: dict[str, list[Record]], img: Path) -> list[str]:
     """Query latency table and histogram."""
     lines = section_generic("Query latency", "query", res, "run `ngm-bench query`")
+    lines[-1:-1] = _latency_rows(latest_per_config(res.get("query", [])))
     png = plot_latency_hist(latest_per_config(res.get("query", [])), img / "query_latency.png")
     return [*lines, f"![Query latency histogram]({_IMG}/{png.name})", ""] if png else lines
+
+
+def _latency_rows(recs: Sequence[Record]) -> list[str]:
+    """Per-request latencies of ``ngm-bench query`` records (nested ``ingest``/``sdf`` dicts)."""
+    rows = []
+    for r in recs:
+        for name, lat in (r.get("ingest_640x480") or {}).items():
+            rows.append([f"keyframe 640x480 ack ({name})", lat.get("p50_ms"), lat.get("p99_ms")])
+        for n, lat in (r.get("sdf") or {}).items():
+            rows.append([f"SDF {n} points", lat.get("p50_ms"), lat.get("p99_ms")])
+    return ["", *table(rows, ["request", "p50 ms", "p99 ms"]), ""] if rows else []
 
 
 def section_scale(res: dict[str, list[Record]], img: Path) -> list[str]:
