@@ -33,8 +33,9 @@ services:
         condition: service_healthy
 
 networks:
-  ngm-net:
-    internal: true
+  # A private bridge: only the service's port is published, and on the host's loopback only.
+  # (An `internal: true` network would also block that published port.)
+  ngm-net: {}
 
 volumes:
   ngm-data:
