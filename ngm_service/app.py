@@ -163,6 +163,7 @@ def serve(args: argparse.Namespace, settings: NgmSettings) -> int:
     """Run the service until SIGINT/SIGTERM."""
     settings = apply_serve_args(args, settings)
     _setup_logging(settings.log_level)
+    _tune_allocator()
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
@@ -198,7 +199,16 @@ def demo(args: argparse.Namespace, settings: NgmSettings) -> int:
     from ngm_service.demo import run_demo
 
     _setup_logging("WARNING")
+    _tune_allocator()
     return run_demo(args, settings)
+
+
+def _tune_allocator() -> None:
+    # glibc unmaps and re-faults the large training temporaries every step; keeping them in
+    # the heap saves ~12% CPU per step (docs/profiles.md). Process-wide, so only here.
+    from ngm_service.training.allocator import tune_glibc_malloc
+
+    tune_glibc_malloc()
 
 
 def status(args: argparse.Namespace) -> int:
