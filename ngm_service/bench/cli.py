@@ -7,7 +7,10 @@ import json
 import sys
 from pathlib import Path
 
-NOT_IMPLEMENTED = ("loop", "speed", "scale")
+from ngm_service.bench.scale import add_scale_parser
+from ngm_service.bench.speed import add_speed_parser
+
+NOT_IMPLEMENTED = ("loop",)
 EXIT_NOT_IMPLEMENTED = 3
 
 
@@ -84,6 +87,8 @@ def build_parser() -> argparse.ArgumentParser:
     qq.add_argument("--repeats", type=int, default=None, help="queries per size (default 200/30)")
     qq.add_argument("--json", action="store_true", help="print the JSON record")
     qq.add_argument("--no-record", action="store_true", help="do not append to benchmarks/results")
+    add_speed_parser(sub)
+    add_scale_parser(sub)
     for name in NOT_IMPLEMENTED:
         s = sub.add_parser(name, help="not implemented yet")
         s.add_argument("rest", nargs=argparse.REMAINDER)
@@ -96,6 +101,8 @@ def main(argv: list[str] | None = None) -> int:
     if args.command in NOT_IMPLEMENTED:
         print(f"ngm-bench {args.command}: not implemented yet", file=sys.stderr)
         return EXIT_NOT_IMPLEMENTED
+    if args.command in ("speed", "scale"):
+        return args.run(args)
     if args.command == "query":
         return _query(args)
     from ngm_service.bench.quality import run_quality

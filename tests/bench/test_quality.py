@@ -81,7 +81,7 @@ def test_quality_prints_one_json_record_and_appends_it(tmp_path, capsys, poses):
         assert "graph_update_ms" in record
 
 
-@pytest.mark.parametrize("name", ["loop", "speed", "scale"])
+@pytest.mark.parametrize("name", ["loop"])
 def test_other_subcommands_are_not_implemented_yet(name, capsys):
     assert main([name]) == 3
     assert "not implemented yet" in capsys.readouterr().err
