@@ -35,6 +35,7 @@ def add_scale_parser(sub: Any) -> None:
     )
     p.add_argument("--laps", type=int, default=1, help="times round the sequence")
     p.add_argument("--profile", default="cpu", help="settings profile")
+    p.add_argument("--config", type=Path, default=None, help="extra settings YAML")
     p.add_argument("--keyframe-every", type=int, default=5, help="a keyframe every N frames")
     p.add_argument(
         "--iterations-per-keyframe", type=int, default=3, help="training steps per keyframe"
@@ -127,7 +128,7 @@ def run_scale(args: argparse.Namespace) -> dict[str, Any]:
         raise SystemExit("--frames, --laps and --keyframe-every must be >= 1")
     if args.iterations_per_keyframe < 0:
         raise SystemExit("--iterations-per-keyframe must be >= 0")
-    settings, device = setup_profile(args.profile, args.device, args.seed)
+    settings, device = setup_profile(args.profile, args.config, args.device, args.seed)
     scene = scene_with_frames(args.scene, args.frames)
     ds = open_dataset(scene)
     n = min(len(ds), args.frames)
@@ -181,7 +182,7 @@ def run_scale(args: argparse.Namespace) -> dict[str, Any]:
         "laps": args.laps,
         "keyframe_every": args.keyframe_every,
         "iterations_per_keyframe": args.iterations_per_keyframe,
-        "keyframes": len(series) + (1 if frames and (series or warmup_s) else 0),
+        "keyframes": mapper.status().keyframes,
         "truncated": truncated,
         "warmup_s": warmup_s,
         "data_s": data_s,

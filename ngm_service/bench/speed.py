@@ -37,6 +37,7 @@ def add_speed_parser(sub: Any) -> None:
     """Register ``ngm-bench speed`` on the subparsers object ``sub``."""
     p = sub.add_parser("speed", help="training, ingest, graph-update and memory micro-benchmarks")
     p.add_argument("--profiles", default="cpu,paper", help="comma-separated settings profiles")
+    p.add_argument("--config", type=Path, default=None, help="extra settings YAML (all profiles)")
     p.add_argument("--steps", type=int, default=15, help="timed training steps per profile")
     p.add_argument("--warmup", type=int, default=3, help="untimed training steps first")
     p.add_argument("--ingest-keyframes", type=int, default=8, help="640x480 keyframes added")
@@ -65,8 +66,11 @@ def _ints(text: str, name: str) -> list[int]:
     return values
 
 
-def setup_profile(profile: str, device: str | None = None, seed: int = 0) -> tuple[Any, Any]:
-    """Settings of ``profile`` and the chosen torch device (threads and malloc set up)."""
+def setup_profile(
+    profile: str, config: Path | None = None, device: str | None = None, seed: int = 0
+) -> tuple[Any, Any]:
+    """Settings of ``profile`` (+ YAML ``config``) and the chosen torch device (threads and
+    malloc set up)."""
     import torch
 
     from ngm_service.config import load_settings
@@ -75,7 +79,7 @@ def setup_profile(profile: str, device: str | None = None, seed: int = 0) -> tup
     overrides: dict[str, Any] = {"seed": seed}
     if device:
         overrides["device"] = device
-    settings = load_settings(profile, None, **overrides)
+    settings = load_settings(profile, config, **overrides)
     if settings.torch_threads:
         torch.set_num_threads(settings.torch_threads)
     dev = choose_device(settings.device)
@@ -243,7 +247,7 @@ def run_speed(args: argparse.Namespace) -> dict[str, Any]:
     per_profile: dict[str, Any] = {}
     device = None
     for name in profiles:
-        settings, device = setup_profile(name, args.device)
+        settings, device = setup_profile(name, args.config, args.device)
         _log(f"{name}: training on {device}")
         train = training_speed(settings, device, args.steps, args.warmup)
         _log(f"{name}: step {train['step_ms']:.0f} ms, {train['points_per_s']:.0f} points/s")
@@ -253,7 +257,7 @@ def run_speed(args: argparse.Namespace) -> dict[str, Any]:
             "ingest_640x480": ingest_speed(settings, device, args.ingest_keyframes),
             "memory_per_field": memory_per_field(settings, device),
         }
-    settings, device = setup_profile(profiles[0], args.device)
+    settings, device = setup_profile(profiles[0], args.config, args.device)
     updates = []
     for n in field_counts:
         updates.append(graph_update_speed(settings, device, n, args.graph_keyframes, args.updates))

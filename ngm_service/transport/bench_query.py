@@ -41,14 +41,23 @@ def _intrinsics() -> dict[str, float]:
     return {"fx": _F, "fy": _F, "cx": (_W - 1) / 2, "cy": (_H - 1) / 2, "width": _W, "height": _H}
 
 
-def _percentiles(ms: Sequence[float]) -> dict[str, float]:
+def _percentiles(ms: Sequence[float]) -> dict[str, Any]:
     a = np.asarray(ms, dtype=np.float64)
     return {
         "p50_ms": float(np.percentile(a, 50)),
         "p99_ms": float(np.percentile(a, 99)),
         "max_ms": float(a.max()),
         "n": int(a.size),
+        "histogram": _histogram(a),
     }
+
+
+def _histogram(ms: np.ndarray, bins: int = 16) -> dict[str, list]:
+    """Counts over log-spaced edges from the fastest to the slowest sample (report plots)."""
+    lo, hi = max(float(ms.min()), 1e-3), max(float(ms.max()), 1e-3)
+    edges = np.geomspace(lo, hi * (1 + 1e-9), bins + 1) if hi > lo else np.array([lo, lo + 1e-3])
+    counts, _ = np.histogram(np.clip(ms, edges[0], edges[-1]), bins=edges)
+    return {"edges": [round(float(e), 4) for e in edges], "counts": counts.tolist()}
 
 
 def _send(
