@@ -31,7 +31,6 @@ from ngm_service.map.config import MapConfig
 from ngm_service.map.field_bank import FieldBank
 from ngm_service.map.instantiation import instantiate_fields
 from ngm_service.map.neighbours import FieldIndex
-from ngm_service.queries.blend import query_shapes
 from ngm_service.queries.config import QueryConfig
 from ngm_service.queries.mesh import MeshCache, extract_mesh_steps
 from ngm_service.queries.render import render_view
@@ -128,13 +127,7 @@ class Mapper:
         if self._warm:
             return 0.0
         t0 = time.perf_counter()
-        for rows, n in query_shapes(self.query_cfg):
-            if wait:
-                self.bank.warm_up(rows, n)
-            else:
-                ids = torch.zeros(rows, dtype=torch.long, device=self.bank.device)
-                p_W = torch.zeros(rows, n, 3, device=self.bank.device)
-                self.bank.infer(ids, p_W, compile_new_shapes=True)
+        self.bank.warm_up_pairs(wait=wait)
         self._warm = True
         return time.perf_counter() - t0
 

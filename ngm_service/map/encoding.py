@@ -64,11 +64,21 @@ class CompiledOrEager:
         enabled: False runs eager from the start.
         max_shapes: Distinct input signatures (shape, stride, dtype, device) that may compile.
         background: Compile off the calling thread.
+        dynamic_first_dim: The first argument's leading size is symbolic (one kernel for every
+            size, e.g. the whole bank's table, which grows by doubling).
     """
 
-    def __init__(self, fn, enabled: bool, max_shapes: int = 4, background: bool = True):
+    def __init__(
+        self,
+        fn,
+        enabled: bool,
+        max_shapes: int = 4,
+        background: bool = True,
+        dynamic_first_dim: bool = False,
+    ):
         self.fn = fn
         self.active = enabled
+        self.dynamic_first_dim = dynamic_first_dim
         self.max_shapes = max_shapes
         self.background = background
         self._ready: dict[tuple, bool] = {}  # signature -> compiled and usable
@@ -90,10 +100,15 @@ class CompiledOrEager:
                 if self._compiled is None:
                     self._compiled = torch.compile(self.fn, dynamic=False)
             with torch.no_grad():
-                self._compiled(*args)
+                self._compiled(*self._mark(args))
             self._ready[key] = True
         except Exception as exc:  # compile problems must never break the service
             self._fail(exc)
+
+    def _mark(self, args: tuple) -> tuple:
+        if self.dynamic_first_dim:
+            torch._dynamo.mark_dynamic(args[0], 0)
+        return args
 
     def wait(self, timeout_s: float | None = None) -> None:
         """Block until the background compiles started so far have finished."""
@@ -105,6 +120,8 @@ class CompiledOrEager:
         if not self.active:
             return self.fn(*args)
         key = tuple((tuple(a.shape), a.stride(), a.dtype, a.device) for a in args)
+        if self.dynamic_first_dim:
+            key = ((None, *key[0][0][1:]), *key[0][1:]), *key[1:]
         if key not in self._ready:
             if not allow_new or len(self._ready) >= self.max_shapes:
                 return self.fn(*args)
@@ -125,7 +142,7 @@ class CompiledOrEager:
             return self.fn(*args)
         try:
             with torch.no_grad():
-                return self._compiled(*args)
+                return self._compiled(*self._mark(args))
         except Exception as exc:  # e.g. a recompile that fails later
             self._fail(exc)
             return self.fn(*args)
@@ -203,31 +220,42 @@ class Encoding(ABC):
         self._index_fn = CompiledOrEager(self.index_maths, enabled, background=bg)
         self._stride = self.levels * self.table_size  # between the channels of one field
         gather = functools.partial(gather_sum, channels=self.features, stride=self._stride)
-        self._gather_fn = CompiledOrEager(gather, enabled, background=bg)
+        self._gather_fn = CompiledOrEager(gather, enabled, background=bg, dynamic_first_dim=True)
+        self.field_stride = self.features * self._stride
+        """Entries of one field's ``[C, L, T]`` tables in a flat batch of tables."""
 
     @abstractmethod
     def shift_init(self, n: int, generator: torch.Generator) -> Tensor:
         """``[n, L, 3]`` per-field random lattice shifts (CPU float32)."""
 
     @abstractmethod
-    def index_maths(self, u: Tensor, shift: Tensor) -> tuple[Tensor, Tensor]:
+    def index_maths(
+        self, u: Tensor, shift: Tensor, base: Tensor | None = None
+    ) -> tuple[Tensor, Tensor]:
         """Vertex rows and weights of unit-cube points (eager, differentiable in ``u``).
 
         Args:
             u: ``[B, N, 3]`` coordinates, the field cube is ``[0, 1]^3``.
-            shift: ``[B, L, 3]`` per-field lattice shifts.
+            shift: ``[B, L, 3]`` per-row lattice shifts, or ``[B, L, 3, N]`` per point.
+            base: int32 ``[B, 1]`` or ``[B, N]`` offset of each row's (or point's) field in
+                the flat tables; None = row b uses field b of a ``[B, C, L, T]`` batch.
 
         Returns:
             ``(idx int32 [B, L, V, N], w [B, L, V, N])``; ``idx`` addresses channel 0 in the
-            flattened ``[B, C, L, T]`` tables of the batch.
+            flattened tables.
         """
 
-    def _level_offsets(self, B: int, device: torch.device) -> Tensor:
-        """``[B, L, 1, 1]`` int32 offset of channel 0 of each (field, level) table in the flat
-        ``[B, C, L, T]`` batch of tables."""
-        b = torch.arange(B, device=device, dtype=torch.int32) * (self.features * self._stride)
+    def _level_offsets(self, B: int, device: torch.device, base: Tensor | None) -> Tensor:
+        """``[B, L, 1 or N]`` int32 offset of channel 0 of each (field, level) table."""
+        if base is None:
+            base = torch.arange(B, device=device, dtype=torch.int32)[:, None] * self.field_stride
         lvl = torch.arange(self.levels, device=device, dtype=torch.int32) * self.table_size
-        return (b[:, None] + lvl[None, :]).view(B, self.levels, 1, 1)
+        return base[:, None, :] + lvl[None, :, None]
+
+    @staticmethod
+    def _shift_per_point(shift: Tensor) -> Tensor:
+        """``[B, L, 3, 1 or N]`` view of per-row or per-point shifts."""
+        return shift if shift.dim() == 4 else shift[..., None]
 
     def wait_compiled(self, timeout_s: float | None = None) -> None:
         """Block until background compiles have finished (benchmarks, warm-up)."""
@@ -239,29 +267,41 @@ class Encoding(ABC):
         """True while the compiled index maths is in use (false after a fallback)."""
         return self._index_fn.active
 
-    def indices(self, u: Tensor, shift: Tensor, allow_new: bool = True) -> tuple[Tensor, Tensor]:
+    def indices(
+        self, u: Tensor, shift: Tensor, base: Tensor | None = None, allow_new: bool = True
+    ) -> tuple[Tensor, Tensor]:
         """:meth:`index_maths`, through ``torch.compile`` when enabled and nothing needs grad.
 
         ``allow_new=False`` uses the compiled kernel only for already compiled shapes.
         """
+        args = (u, shift) if base is None else (u, shift, base)
         if u.requires_grad or shift.requires_grad:
-            return self.index_maths(u, shift)
-        return self._index_fn(u, shift, allow_new=allow_new)
+            return self.index_maths(*args)
+        return self._index_fn(*args, allow_new=allow_new)
 
-    def encode(self, u: Tensor, table: Tensor, shift: Tensor, allow_new: bool = True) -> Tensor:
+    def encode(
+        self,
+        u: Tensor,
+        table: Tensor,
+        shift: Tensor,
+        allow_new: bool = True,
+        base: Tensor | None = None,
+    ) -> Tensor:
         """Features of points in their fields.
 
         Args:
             u: ``[B, N, 3]`` unit-cube coordinates.
-            table: ``[B, C, L, T]`` tables of the B fields.
-            shift: ``[B, L, 3]`` lattice shifts.
+            table: ``[B, C, L, T]`` tables of the B fields, or with ``base`` any contiguous
+                stack of tables (e.g. the whole bank's).
+            shift: ``[B, L, 3]`` lattice shifts (or ``[B, L, 3, N]`` per point).
             allow_new: May start a cold compile for a new shape (seconds).
+            base: See :meth:`index_maths`.
 
         Returns:
             ``[B, L * C, N]`` features (level-major).
         """
         B, N, _ = u.shape
-        idx, w = self.indices(u, shift, allow_new)
+        idx, w = self.indices(u, shift, base, allow_new)
         flat = table.reshape(-1)  # a view when the rows were gathered (contiguous)
         threaded = flat.device.type == "cpu" and self.cfg.channel_threads
         fused = None

@@ -42,11 +42,13 @@ class HashGridEncoding(Encoding):
         # Sub-cell shift per level (in cells), so that fields do not share cell boundaries.
         return torch.rand(n, self.levels, 3, generator=generator)
 
-    def index_maths(self, u: Tensor, shift: Tensor) -> tuple[Tensor, Tensor]:
+    def index_maths(
+        self, u: Tensor, shift: Tensor, base: Tensor | None = None
+    ) -> tuple[Tensor, Tensor]:
         B = u.shape[0]
         dev = u.device
         res = self._res.to(dev)[None, :, None, None]  # [1, L, 1, 1]
-        x = u.transpose(1, 2)[:, None] * res + shift[..., None]  # [B, L, 3, N]
+        x = u.transpose(1, 2)[:, None] * res + self._shift_per_point(shift)  # [B, L, 3, N]
         x0 = torch.floor(x)
         frac = x - x0
         cell = x0.to(torch.int32)
@@ -59,7 +61,7 @@ class HashGridEncoding(Encoding):
             dtype=torch.int32,
             device=dev,
         )[None, :, None]
-        off = self._level_offsets(B, dev)[:, :, 0]  # [B, L, 1]
+        off = self._level_offsets(B, dev, base)  # [B, L, 1 or N]
         idx_c, w_c = [], []
         for corner in range(8):
             bits = [(corner >> i) & 1 for i in range(3)]

@@ -48,11 +48,14 @@ class PermutohedralEncoding(Encoding):
     def shift_init(self, n: int, generator: torch.Generator) -> Tensor:
         return torch.randn(n, self.levels, 3, generator=generator) * SHIFT_STD
 
-    def index_maths(self, u: Tensor, shift: Tensor) -> tuple[Tensor, Tensor]:
+    def index_maths(
+        self, u: Tensor, shift: Tensor, base: Tensor | None = None
+    ) -> tuple[Tensor, Tensor]:
         B = u.shape[0]
         sf = self._sf.to(u.device)
         u_t = u.transpose(1, 2)  # [B, 3, N]
-        c = [(u_t[:, None, i, :] + shift[:, :, i, None]) * sf[None, :, i, None] for i in range(3)]
+        sh = self._shift_per_point(shift)  # [B, L, 3, 1 or N]
+        c = [(u_t[:, None, i, :] + sh[:, :, i]) * sf[None, :, i, None] for i in range(3)]
         # Elevation onto the hyperplane, in the reference's accumulation order (bit-exact).
         s21 = c[2] + c[1]
         e = torch.stack([s21 + c[0], s21 - c[0], c[2] - 2 * c[1], -3 * c[2]], dim=2)  # [B,L,4,N]
@@ -72,7 +75,7 @@ class PermutohedralEncoding(Encoding):
             for j in range(4)
         ]
         w = torch.stack([1.0 + D[0] - D[3], D[1] - D[0], D[2] - D[1], D[3] - D[2]], dim=2)
-        off = self._level_offsets(B, u.device)[:, :, 0]  # [B, L, 1], folded into each vertex
+        off = self._level_offsets(B, u.device, base)  # [B, L, 1 or N], folded into each vertex
         return self._hash(rem0[:, :, :3].to(torch.int32), rank[:, :, :3], off), w
 
     @staticmethod

@@ -15,6 +15,7 @@ from collections.abc import Sequence
 import torch
 from torch import Tensor
 
+from ngm_service.map import pair_inference
 from ngm_service.map.config import MapConfig
 from ngm_service.map.encoding import make_encoding
 
@@ -226,6 +227,17 @@ class FieldBank:
         :meth:`warm_up`); by default a new shape runs eager instead of stalling on a compile.
         """
         return self.forward(field_ids, p_W, compile_new_shapes=compile_new_shapes)
+
+    def infer_pairs(
+        self, field: Tensor, p_W: Tensor, *, compile_new_shapes: bool = False
+    ) -> Tensor:
+        """``[P, 4]`` raw outputs of field ``field[i]`` at ``p_W[i]`` (no padding, no autograd;
+        see ``map.pair_inference``)."""
+        return pair_inference.infer_pairs(self, field, p_W, allow_new=compile_new_shapes)
+
+    def warm_up_pairs(self, wait: bool = False) -> None:
+        """Compile (when enabled) :meth:`infer_pairs` for its fixed bucket sizes."""
+        pair_inference.warm_up_pairs(self, wait)
 
     def warm_up(self, n_fields: int, n_points: int) -> None:
         """Compile (when enabled) the ``[n_fields, n_points]`` shape, e.g. a query chunk size."""

@@ -12,6 +12,8 @@ from typing import Any
 import numpy as np
 import torch
 
+_PARALLEL_MIN_POINTS = 16_384
+
 
 class FieldIndex:
     """k-nearest field centres of query points.
@@ -95,9 +97,10 @@ class FieldIndex:
         ids = np.full((n, k), -1, np.int64)
         dist = np.full((n, k), np.inf, np.float32)
         if self._tree is not None and n:
-            d, j = self._tree.query(
-                pts, k=k, distance_upper_bound=max_distance_m, workers=self._workers
-            )
+            # scipy splits a query over Python threads started per call: ~1 ms that only
+            # pays off for large queries
+            workers = self._workers if n >= _PARALLEL_MIN_POINTS else 1
+            d, j = self._tree.query(pts, k=k, distance_upper_bound=max_distance_m, workers=workers)
             d = np.asarray(d).reshape(n, k)
             j = np.asarray(j).reshape(n, k)
             found = j < len(self._ids)

@@ -6,8 +6,9 @@ sum_k u_k f_k(x) with u = softmax(-xi d) over the k neighbours (the second one i
 d_2 > r, as in the paper); neighbours whose weight falls below ``cfg.skip_weight`` (1e-3) are
 dropped and the rest renormalised (saves most second-field evaluations: d_2 - d_1 > ln(1000) / xi).
 
-(point, field) pairs are sorted by field and padded into equal-length rows so that the bank
-evaluates them with a few batched calls.
+Evaluation without autograd goes through ``bank.infer_pairs`` (``map.pair_inference``: no
+padding of the encoding); the differentiable path (autograd gradients) sorts the (point,
+field) pairs by field and pads them into equal-length rows for ``bank.forward``.
 """
 
 from __future__ import annotations
@@ -25,9 +26,9 @@ from ngm_service.queries.config import QueryConfig
 
 SKIP_WEIGHT = 1e-3
 """Default of ``QueryConfig.skip_weight``."""
-# Each row costs a copy of its field's tables (L x T x C floats, ~0.5 MB) on top of its points,
-# so rows are long; two lengths and a fixed number of rows per call keep the number of distinct
-# shapes the bank's compiled path sees at two.
+# (autograd path) Each row costs a copy of its field's tables (L x T x C floats, ~0.5 MB) on top
+# of its points, so rows are long; two lengths and a fixed number of rows per call keep the
+# number of distinct shapes at two.
 _ROW_LENGTHS = (512, 16384)
 _ROW_OVERHEAD_POINTS = 4096
 _ROWS_PER_CALL = {512: 64, 16384: 8}
@@ -111,11 +112,6 @@ def _row_length(counts: np.ndarray) -> int:
         if cost < best_cost:
             best, best_cost = n, cost
     return best
-
-
-def query_shapes(cfg: QueryConfig) -> list[tuple[int, int]]:
-    """The (rows, row length) shapes ``evaluate_pairs`` calls the bank with (for warm-up)."""
-    return [(_rows_per_call(n, cfg.infer_batch_points), n) for n in _ROW_LENGTHS]
 
 
 def _rows_per_call(n: int, max_points_per_call: int) -> int:
@@ -212,9 +208,7 @@ def blend(
         for start in range(0, p_W.shape[0], cfg.chunk_points):
             chunk = p_W[start : start + cfg.chunk_points]
             pairs = find_pairs(bank, index, chunk, cfg)
-            vals = evaluate_pairs(
-                bank.infer, pairs.field, chunk[pairs.point], cfg.infer_batch_points
-            )
+            vals = bank.infer_pairs(pairs.field, chunk[pairs.point])
             parts.append(blend_pairs(chunk.shape[0], pairs, vals, pairs.weight, with_color))
     if not parts:
         empty = p_W.new_zeros((0,))

@@ -68,6 +68,12 @@ class AnalyticBank:
         self.infer_calls += 1
         return self.forward(field_ids, p_W)
 
+    @torch.no_grad()
+    def infer_pairs(self, field: torch.Tensor, p_W: torch.Tensor) -> torch.Tensor:
+        """``[P, 4]`` output of field ``field[i]`` at ``p_W[i]`` (one evaluation per pair)."""
+        self.infer_calls += 1
+        return self.forward(field, p_W[:, None])[:, 0]
+
 
 def grid_centers(lo, hi, step) -> np.ndarray:
     """Field centres on a regular grid inside [lo, hi]."""

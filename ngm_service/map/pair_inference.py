@@ -1,0 +1,158 @@
+"""Evaluate (field, point) pairs without padding the encoding: the fast path of every query.
+
+The batched ``FieldBank.forward`` wants equal-length rows per field, so a query with a few
+points in each of many fields pays for its padding and for a copy of every row's tables
+(0.5 MB a field). Here instead the encoding runs on the flat list of pairs: each pair carries
+its field's pose, lattice shift and table offset into the bank's own (uncopied) tables, so the
+index maths and the gather cost exactly one evaluation per pair. Only the tiny per-field MLP
+is batched by padded rows (a 32 x 16 matmul per point, where padding is cheap).
+
+Pairs are evaluated in buckets of fixed sizes (``PAIR_BUCKETS``), the last one padded, so
+that the compiled index maths sees two shapes however many points a query has.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import TYPE_CHECKING
+
+import numpy as np
+import torch
+from torch import Tensor
+
+if TYPE_CHECKING:
+    from ngm_service.map.field_bank import FieldBank
+
+PAIR_BUCKETS = (2048, 65536)
+"""Pairs per encoding call: small queries pad to the first, large ones use the second."""
+_MLP_ROW_LENGTHS = (16, 64, 256, 1024, 4096)
+_MLP_ROW_OVERHEAD = 32  # points' worth of per-row cost (weight gather, bmm setup)
+_INT32_LIMIT = 2**31
+
+
+def mlp_rows(field_sorted: np.ndarray) -> tuple[np.ndarray, np.ndarray, int]:
+    """Cut the runs of a field-sorted pair list into rows of one length.
+
+    Args:
+        field_sorted: int64 ``[P]`` field ids, ascending.
+
+    Returns:
+        slot: ``[P]`` position ``row * n + col`` of each pair; row_field: ``[R]`` field of
+        each row; n: the row length (the one of ``_MLP_ROW_LENGTHS`` with least padding plus
+        per-row overhead).
+    """
+    uniq, first, counts = np.unique(field_sorted, return_index=True, return_counts=True)
+    costs = [float((-(-counts // n) * (n + _MLP_ROW_OVERHEAD)).sum()) for n in _MLP_ROW_LENGTHS]
+    n = _MLP_ROW_LENGTHS[int(np.argmin(costs))]
+    rows_per_field = -(-counts // n)
+    row_start = np.cumsum(rows_per_field) - rows_per_field
+    rank = np.arange(len(field_sorted)) - np.repeat(first, counts)
+    row = np.repeat(row_start, counts) + rank // n
+    return row * n + rank % n, np.repeat(uniq, rows_per_field), n
+
+
+def _tables_and_base(bank: FieldBank, field: Tensor) -> tuple[Tensor, Tensor]:
+    """Flat tables and each pair's int32 offset into them.
+
+    The bank's own tables are used in place while every offset fits int32 (16k fields of the
+    paper's size); beyond that only the queried fields' tables are copied.
+    """
+    per_field = bank.encoding.field_stride
+    table = bank.params["table"]
+    if table.shape[0] * per_field < _INT32_LIMIT:
+        return table.reshape(-1), (field * per_field).to(torch.int32)
+    uniq, local = torch.unique(field, return_inverse=True)
+    return table.index_select(0, uniq).reshape(-1), (local * per_field).to(torch.int32)
+
+
+def _bucket(n_pairs: int) -> int:
+    for size in PAIR_BUCKETS:
+        if n_pairs <= size:
+            return size
+    return PAIR_BUCKETS[-1]
+
+
+def encode_pairs(bank: FieldBank, field: Tensor, p_W: Tensor, allow_new: bool) -> Tensor:
+    """``[L * C, P]`` features of pairs (any order), bucket by bucket."""
+    table, base = _tables_and_base(bank, field)
+    T = bank.T_W_F.index_select(0, field)  # [P, 4, 4]
+    # u = R^T (p - t) / (2 r) + 1/2, built as [3, P] rows so the index maths reads
+    # each coordinate contiguously.
+    u3 = torch.einsum("pji,pj->ip", T[:, :3, :3], p_W - T[:, :3, 3])
+    u3 = u3 * (0.5 / bank.radius_m) + 0.5
+    shift = bank.shift.index_select(0, field).permute(1, 2, 0)  # [L, 3, P]
+    size = _bucket(field.shape[0])
+    parts = []
+    for start in range(0, field.shape[0], size):
+        stop = min(start + size, field.shape[0])
+        pad = size - (stop - start)
+        u_b, sh_b, base_b = u3[:, start:stop], shift[..., start:stop], base[start:stop]
+        if pad:  # repeat the last pair: a valid point of a valid field
+            u_b = torch.cat([u_b, u_b[:, -1:].expand(3, pad)], dim=1)
+            sh_b = torch.cat([sh_b, sh_b[..., -1:].expand(*sh_b.shape[:2], pad)], dim=2)
+            base_b = torch.cat([base_b, base_b[-1:].expand(pad)])
+        feat = bank.encoding.encode(
+            u_b.contiguous()[None].transpose(1, 2),
+            table,
+            sh_b.contiguous()[None],
+            allow_new,
+            base=base_b[None],
+        )
+        parts.append(feat[0, :, : stop - start])
+    return parts[0] if len(parts) == 1 else torch.cat(parts, dim=1)
+
+
+def mlp_pairs(bank: FieldBank, field_sorted: Tensor, feat: Tensor) -> Tensor:
+    """``[P, 4]`` raw outputs of the per-field MLPs on ``feat [D, P]`` (pairs sorted by field)."""
+    slot_np, row_field_np, n = mlp_rows(field_sorted.cpu().numpy())
+    dev = feat.device
+    slot = torch.from_numpy(slot_np).to(dev)
+    row_field = torch.from_numpy(row_field_np).to(dev)
+    R, D = row_field.shape[0], feat.shape[0]
+    x = feat.new_zeros((D, R * n)).index_copy_(1, slot, feat).view(D, R, n).transpose(0, 1)
+    p = bank.params
+    h = torch.relu(torch.baddbmm(p["b1"][row_field, :, None], p["w1"][row_field], x))
+    out = torch.baddbmm(p["b2"][row_field, :, None], p["w2"][row_field], h)  # [R, 4, n]
+    return out.transpose(1, 2).reshape(R * n, -1).index_select(0, slot)
+
+
+@torch.no_grad()
+def infer_pairs(bank: FieldBank, field: Tensor, p_W: Tensor, *, allow_new: bool = False) -> Tensor:
+    """Raw outputs ``(r, g, b, s)`` of field ``field[i]`` at ``p_W[i]`` for P pairs.
+
+    Args:
+        bank: The field bank.
+        field: int64 ``[P]`` field ids (any order; alive fields).
+        p_W: ``[P, 3]`` world points.
+        allow_new: May start a (background) compile for a bucket shape not compiled yet.
+
+    Returns:
+        ``[P, 4]`` in the order of the pairs.
+    """
+    if field.shape[0] == 0:
+        return p_W.new_zeros((0, 4))
+    field = field.to(bank.device, torch.long)
+    p_W = p_W.to(bank.device, torch.float32)
+    order = torch.argsort(field, stable=True)
+    field_s = field[order]
+    feat = encode_pairs(bank, field_s, p_W[order], allow_new)
+    out = torch.empty((field.shape[0], 4), device=p_W.device)
+    out[order] = mlp_pairs(bank, field_s, feat)
+    return out
+
+
+def warm_up_pairs(bank: FieldBank, wait: bool) -> None:
+    """Compile (when enabled) the encoding for every pair bucket."""
+    ids = bank.alive_ids()
+    fid = int(ids[0]) if ids.numel() else 0
+    for size in PAIR_BUCKETS:
+        field = torch.full((size,), fid, dtype=torch.long, device=bank.device)
+        p_W = bank.T_W_F[fid, :3, 3].expand(size, 3).contiguous()
+        infer_pairs(bank, field, p_W, allow_new=True)
+    if wait:
+        bank.encoding.wait_compiled()
+
+
+def bucket_count(n_pairs: int) -> int:
+    """Encoding calls of ``n_pairs`` pairs (for docs and tests)."""
+    return max(1, math.ceil(n_pairs / _bucket(n_pairs)))
