@@ -1,4 +1,4 @@
-"""``ngm-bench``: benchmarks of the method and the service (``quality`` implemented)."""
+"""``ngm-bench``: benchmarks of the method and the service (``quality``, ``query``, ``loop``)."""
 
 from __future__ import annotations
 
@@ -7,10 +7,11 @@ import json
 import sys
 from pathlib import Path
 
+from ngm_service.bench.loop import add_loop_parser
 from ngm_service.bench.scale import add_scale_parser
 from ngm_service.bench.speed import add_speed_parser
 
-NOT_IMPLEMENTED = ("loop",)
+NOT_IMPLEMENTED: tuple[str, ...] = ()
 EXIT_NOT_IMPLEMENTED = 3
 
 
@@ -89,6 +90,7 @@ def build_parser() -> argparse.ArgumentParser:
     qq.add_argument("--no-record", action="store_true", help="do not append to benchmarks/results")
     add_speed_parser(sub)
     add_scale_parser(sub)
+    add_loop_parser(sub)
     for name in NOT_IMPLEMENTED:
         s = sub.add_parser(name, help="not implemented yet")
         s.add_argument("rest", nargs=argparse.REMAINDER)
@@ -101,7 +103,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.command in NOT_IMPLEMENTED:
         print(f"ngm-bench {args.command}: not implemented yet", file=sys.stderr)
         return EXIT_NOT_IMPLEMENTED
-    if args.command in ("speed", "scale"):
+    if args.command in ("speed", "scale", "loop"):
         return args.run(args)
     if args.command == "query":
         return _query(args)

@@ -81,12 +81,6 @@ def test_quality_prints_one_json_record_and_appends_it(tmp_path, capsys, poses):
         assert "graph_update_ms" in record
 
 
-@pytest.mark.parametrize("name", ["loop"])
-def test_other_subcommands_are_not_implemented_yet(name, capsys):
-    assert main([name]) == 3
-    assert "not implemented yet" in capsys.readouterr().err
-
-
 def test_query_measures_a_running_service(make_service, zrouter, capsys, tmp_path, monkeypatch):
     make_service()
     monkeypatch.chdir(tmp_path)  # the record goes to ./benchmarks/results of this run
