@@ -35,6 +35,9 @@ class EngineConfig(BaseModel):
     """Pixels rendered per unit of work; SDF queries are served between units."""
     event_interval_s: float = Field(1.0, gt=0)
     """Least seconds between two 'training' map events."""
+    query_thread: bool = True
+    """Serve SDF and status queries on their own thread, concurrently with training (a query
+    then waits only for map writes, not for a whole training step)."""
     query_grace_s: float = Field(0.05, ge=0)
     """After answering a query, hold training this long so that the client's next query runs at
     once instead of waiting for a whole training step (0: train right away)."""

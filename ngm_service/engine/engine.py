@@ -37,6 +37,8 @@ from ngm_service.engine.commands import (
     log_failed_ingest,
 )
 from ngm_service.engine.config import EngineConfig
+from ngm_service.engine.map_lock import MapLock
+from ngm_service.engine.query_thread import QueryThread
 from ngm_service.engine.worker import EventCallback, Worker
 
 logger = logging.getLogger(__name__)
@@ -94,6 +96,7 @@ class MappingEngine:
             wake=threading.Event(),
         )
         save = self._write_checkpoint if data_dir is not None else None
+        lock = MapLock()
         self._worker = Worker(
             mapper,
             self._lanes,
@@ -102,7 +105,12 @@ class MappingEngine:
             device=device,
             save=save,
             on_event=on_event,
+            map_lock=lock,
+            concurrent_queries=cfg.query_thread,
         )
+        self._queries = QueryThread(self._worker, self._lanes, lock) if cfg.query_thread else None
+        if cfg.query_thread:
+            mapper.write_guard = lock.write  # the optimizer's write-back of each step
         self._stop = threading.Event()
         self._drain = threading.Event()
         self._thread: threading.Thread | None = None
@@ -122,6 +130,8 @@ class MappingEngine:
         self._thread = threading.Thread(target=self._run, name="ngm-engine", daemon=True)
         self._accepting = True
         self._thread.start()
+        if self._queries is not None:
+            self._queries.start(self._stop, self._drain)
 
     def stop(self, timeout_s: float = 30.0) -> None:
         """Stop accepting, finish queued work, write a checkpoint (if configured), stop.
@@ -135,6 +145,8 @@ class MappingEngine:
         self._drain.set()
         self._lanes.wake.set()
         self._thread.join(timeout_s)
+        if self._queries is not None:
+            self._queries.join(5.0)
         self._stop.set()
         self._lanes.wake.set()
         self._thread.join(5.0)

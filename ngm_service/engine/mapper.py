@@ -39,7 +39,7 @@ from ngm_service.queries.visibility import seen_mask
 from ngm_service.storage.config import StorageConfig
 from ngm_service.storage.keyframes import KeyframeStore
 from ngm_service.training.config import TrainingConfig
-from ngm_service.training.trainer import Trainer, observed_fields
+from ngm_service.training.trainer import Trainer, WriteGuard, observed_fields
 
 
 @dataclass(frozen=True)
@@ -86,6 +86,9 @@ class Mapper:
         self.storage_cfg = storage_cfg or StorageConfig()
         self.device = torch.device(device)
         self.seed = int(seed)
+        self.write_guard: WriteGuard | None = None
+        """Held while a training step writes the bank (set by an engine whose queries run on
+        another thread; the rest of the mapper's writers run under the engine's lock)."""
         self.reset()
 
     @classmethod
@@ -201,7 +204,9 @@ class Mapper:
         """One training step over the stored keyframes."""
         if len(self.store) == 0:
             return StepReport(touched_field_ids=())
-        report = self.trainer.step(self.store, self._observed.to(self.bank.device))
+        report = self.trainer.step(
+            self.store, self._observed.to(self.bank.device), guard=self.write_guard
+        )
         self.iterations += 1
         if report.touched_field_ids:
             self.mesh_cache.mark_dirty(report.touched_field_ids)

@@ -11,7 +11,10 @@ Each turn of the loop does one unit of work, always in this order:
    the ``iterations_per_frame`` steps owed to the last keyframe, whose ack waits for them.
 
 So a fast query waits for at most one unit of other work: one training step, one render band
-(``render_chunk_pixels``) or one mesh unit. A mapper with ``mesh_steps(voxel_size_m, bounds)``
+(``render_chunk_pixels``) or one mesh unit. With ``concurrent_queries`` the fast lane is served
+by the engine's query thread instead (``engine.query_thread``) and a query waits at most for a
+unit that holds the map lock: an ingest command, a render band or mesh unit, or the write-back
+of a training step (not the whole step). A mapper with ``mesh_steps(voxel_size_m, bounds)``
 (a generator that yields between block batches and returns the ``MeshResult``) is meshed in
 those batches; otherwise ``mesh`` is one unit and its duration is the bound.
 """
@@ -50,6 +53,7 @@ from ngm_service.engine.commands import (
     device_memory_mb,
 )
 from ngm_service.engine.config import EngineConfig
+from ngm_service.engine.map_lock import MapLock
 
 logger = logging.getLogger(__name__)
 
@@ -77,6 +81,9 @@ class Worker:
         device: Name of the device the map lives on (for status).
         save: Writes a checkpoint of ``mapper.state_dict()``; returns its path.
         on_event: Called (on this thread) after every change of the map; must not block.
+        map_lock: Held around every change of the map and every slow-query unit (shared with
+            the query thread); None = a private lock.
+        concurrent_queries: The fast lane is served by another thread (do not serve it here).
     """
 
     def __init__(
@@ -89,8 +96,12 @@ class Worker:
         device: str = "cpu",
         save: Callable[[dict[str, Any]], str] | None = None,
         on_event: EventCallback | None = None,
+        map_lock: MapLock | None = None,
+        concurrent_queries: bool = False,
     ) -> None:
         self.mapper = mapper
+        self.map_lock = map_lock or MapLock()
+        self.concurrent_queries = concurrent_queries
         self._lanes = lanes
         self._cfg = cfg
         self._iterations_per_frame = iterations_per_frame
@@ -143,9 +154,9 @@ class Worker:
         Returns:
             True when any work was done.
         """
-        busy = self._serve_fast()
+        busy = False if self.concurrent_queries else self._serve_fast()
         if busy:
-            self._last_query_s = time.perf_counter()
+            self.note_query()
         if self._slow_unit():
             return True
         if self._lockstep is None and not self._training_overdue(train) and self._ingest_one():
@@ -164,6 +175,16 @@ class Worker:
             return False
         last_step = self.step_times[-1] if self.step_times else self.started_perf_s
         return time.perf_counter() - last_step >= self._cfg.max_train_gap_s
+
+    def note_query(self) -> None:
+        """A query was served (starts the query grace; called by the query thread too)."""
+        self._last_query_s = time.perf_counter()
+
+    def execute_fast(self, cmd: Command) -> None:
+        """Run an SDF or status query and resolve its future (the caller holds the map
+        lock when queries run on another thread)."""
+        self._execute(cmd, self._run_fast)
+        self.note_query()
 
     def _holding_for_queries(self) -> bool:
         """Query grace: right after a query, wait for the next one instead of training, unless
@@ -207,7 +228,8 @@ class Worker:
             self._slow = (cmd, self._slow_job(cmd))
         cmd, job = self._slow
         try:
-            next(job)
+            with self.map_lock.write():
+                next(job)
         except StopIteration as done:
             self._slow = None
             self.version = self.mapper.map_version
@@ -220,12 +242,14 @@ class Worker:
     def _ingest_one(self) -> bool:
         frame = self._lanes.take_frame()
         if frame is not None:
-            self._execute(frame, self._run_ingest)
+            with self.map_lock.write():
+                self._execute(frame, self._run_ingest)
         try:
             cmd = self._lanes.ingest.get_nowait()
         except queue.Empty:
             return frame is not None
-        self._execute(cmd, self._run_ingest)
+        with self.map_lock.write():
+            self._execute(cmd, self._run_ingest)
         return True
 
     def _train_one(self) -> bool:

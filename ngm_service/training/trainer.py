@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
+from contextlib import AbstractContextManager, nullcontext
+
 import numpy as np
 import torch
 from torch import Tensor
@@ -23,6 +26,8 @@ from ngm_service.training.sampling import (
 )
 
 LOSS_NAMES = ("color", "depth", "freespace", "tsdf", "total")
+WriteGuard = Callable[[], AbstractContextManager]
+"""Makes the context held while a step writes the bank (``engine.map_lock.MapLock.write``)."""
 
 
 class Trainer:
@@ -94,12 +99,19 @@ class Trainer:
             dirs=dirs,
         )
 
-    def step(self, source: KeyframeSource, observed_field_ids: Tensor | None = None) -> StepReport:
+    def step(
+        self,
+        source: KeyframeSource,
+        observed_field_ids: Tensor | None = None,
+        guard: WriteGuard | None = None,
+    ) -> StepReport:
         """One training step.
 
         Args:
             source: Keyframes with their current poses.
             observed_field_ids: Fields seen in the current frame (sampled preferentially).
+            guard: Held around the write-back of the updated rows only (the map may be read
+                concurrently by queries during sampling, forward and backward).
 
         Returns:
             Touched field ids, the weighted losses (floats) and the number of points.
@@ -107,9 +119,9 @@ class Trainer:
         batch = self.sample(source, observed_field_ids)
         if batch is None or not bool(batch.field_valid.any()):
             return StepReport(touched_field_ids=(), losses={}, points=0)
-        return self.step_on(batch)
+        return self.step_on(batch, guard)
 
-    def step_on(self, batch: RayBatch) -> StepReport:
+    def step_on(self, batch: RayBatch, guard: WriteGuard | None = None) -> StepReport:
         """Forward, backward and optimizer update on a given batch (fixed-batch tests use it)."""
         B, R, S = batch.l_s.shape
         leaves = leaf_params(self.bank, batch.field_ids)
@@ -119,7 +131,8 @@ class Trainer:
         )
         losses["total"].backward()
         rows = torch.nonzero(batch.field_valid, as_tuple=True)[0]
-        self.optimizer.step(self.bank, batch.field_ids, leaves, rows)
+        with (guard or nullcontext)():
+            self.optimizer.step(self.bank, batch.field_ids, leaves, rows)
         self.steps += 1
         self.last_batch = batch
         values = torch.stack([losses[k].detach() for k in LOSS_NAMES]).tolist()
