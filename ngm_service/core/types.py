@@ -153,3 +153,9 @@ class MapStatus:
     last_graph_seq: int | None
     field_bank_mb: float
     keyframe_store_mb: float
+    keyframes_in_ram: int = 0
+    """Keyframes whose images own a row in RAM (all of them without a RAM cap)."""
+    keyframes_spilled: int = 0
+    """Keyframes whose images were spilled to disk (``storage.keyframe_ram_mb``)."""
+    keyframe_spill_mb: float = 0.0
+    """Size of the spill files on disk, MiB."""

@@ -36,8 +36,8 @@ from ngm_service.queries.mesh import MeshCache, extract_mesh_steps
 from ngm_service.queries.render import render_view
 from ngm_service.queries.sdf import query_sdf
 from ngm_service.queries.visibility import seen_mask
+from ngm_service.storage.capped_store import build_keyframe_store
 from ngm_service.storage.config import StorageConfig
-from ngm_service.storage.keyframes import KeyframeStore
 from ngm_service.training.config import TrainingConfig
 from ngm_service.training.trainer import Trainer, WriteGuard, observed_fields
 
@@ -107,7 +107,9 @@ class Mapper:
         """Forget every keyframe and field (a fresh, empty map)."""
         self.bank = FieldBank(self.map_cfg, self.device, seed=self.seed)
         self.anchors = Anchors(self.bank, self.map_cfg.parent_rule)
-        self.store = KeyframeStore(device="cpu")
+        if hasattr(self, "store"):
+            self.store.close()  # its spill files, if any
+        self.store = build_keyframe_store(self.storage_cfg, device="cpu")
         self.trainer = Trainer(self.bank, self.map_cfg, self.training_cfg, self.device)
         self.index = FieldIndex(self.bank)
         self.mesh_cache = MeshCache()
@@ -204,6 +206,7 @@ class Mapper:
         """One training step over the stored keyframes."""
         if len(self.store) == 0:
             return StepReport(touched_field_ids=())
+        self.store.read_back_step()  # spilled keyframes take turns (none without a RAM cap)
         report = self.trainer.step(
             self.store, self._observed.to(self.bank.device), guard=self.write_guard
         )
@@ -249,7 +252,7 @@ class Mapper:
 
     def _seen(self, p_W: torch.Tensor, margin_m: float) -> torch.Tensor:
         """bool [N]: some stored keyframe (current pose) saw the point (see queries.visibility)."""
-        slots = self.store.slots()
+        slots = self.store.all_slots()  # spilled keyframes too: they saw the older parts
         return seen_mask(
             p_W,
             self.store.poses_W_C(slots),
@@ -274,6 +277,7 @@ class Mapper:
 
     def status(self) -> MapStatus:
         """Counters for status replies."""
+        kf = self.store.stats()
         return MapStatus(
             keyframes=len(self.store),
             fields=int(self.bank.alive.sum()),
@@ -282,6 +286,9 @@ class Mapper:
             last_graph_seq=self.last_graph_seq,
             field_bank_mb=self.bank.memory_mb(),
             keyframe_store_mb=self.store.memory_mb(),
+            keyframes_in_ram=kf.keyframes_in_ram,
+            keyframes_spilled=kf.keyframes_spilled,
+            keyframe_spill_mb=kf.spill_mb,
         )
 
     # ------------------------------------------------------------------- state
@@ -289,7 +296,7 @@ class Mapper:
         """Everything needed to restore the map (checkpoints)."""
         return {
             "bank": self.bank.state_dict(),
-            "anchors": self.anchors.state_dict(),
+            "anchors": _numpy_to_tensors(self.anchors.state_dict()),
             "store": self.store.state_dict(),
             "trainer": self.trainer.state_dict(),
             "counters": {
@@ -313,3 +320,13 @@ class Mapper:
         self.iterations = int(counters["iterations"])
         self._rng.bit_generator.state = state["rng"]
         self.index = FieldIndex(self.bank)
+
+
+def _numpy_to_tensors(state: Any) -> Any:
+    """numpy arrays (at any depth) as tensors: checkpoints load with ``weights_only=True``,
+    which refuses pickled numpy arrays (``Anchors.load_state_dict`` takes either)."""
+    if isinstance(state, np.ndarray):
+        return torch.from_numpy(state.copy())
+    if isinstance(state, dict):
+        return {k: _numpy_to_tensors(v) for k, v in state.items()}
+    return state

@@ -17,8 +17,17 @@ class StorageConfig(BaseModel):
     """Directory for the write-ahead log and checkpoints; None keeps everything in memory."""
     depth_format: Literal["float16", "uint16"] = "float16"
     """In-memory depth encoding of stored keyframes."""
-    max_keyframes_in_ram: int | None = Field(None, ge=1)
-    """Cap of keyframes held in RAM; older ones spill to the data dir (None = no cap)."""
+    keyframe_ram_mb: float | None = Field(None, gt=0)
+    """Cap of the keyframe images held in RAM, MiB (None = no cap). Older keyframes spill to
+    ``<data_dir>/spill`` (without a data dir: a private temporary directory removed at exit)
+    and are read back for training at a reduced rate; read-back rows count against the cap."""
+    max_keyframes_in_ram: int | None = Field(None, ge=2)
+    """Cap of the keyframes with images in RAM, read-back ones included (None = no cap); spills
+    like ``keyframe_ram_mb`` (with both set, the smaller cap applies)."""
+    read_back_keyframes: int = Field(4, ge=1)
+    """Rows of the read-back cache of spilled keyframes (at most half of the capped rows)."""
+    spill_reads_per_step: int = Field(1, ge=1)
+    """Spilled keyframes read from disk per training step (the rate they are trained at)."""
     checkpoint_interval_s: float = Field(300.0, gt=0)
     """Seconds between periodic checkpoints when a data dir is set."""
     checkpoints_kept: int = Field(3, ge=1)
