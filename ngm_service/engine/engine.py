@@ -19,8 +19,14 @@ from concurrent.futures import TimeoutError as FutureTimeout
 from pathlib import Path
 from typing import Any
 
-from ngm_service.core.errors import DeadlineExceeded, InvalidInput, NotReady, Overloaded
-from ngm_service.core.types import MeshResult
+from ngm_service.core.errors import (
+    DeadlineExceeded,
+    InvalidInput,
+    NotReady,
+    Overloaded,
+    UnknownKeyframe,
+)
+from ngm_service.core.types import GraphUpdate, MeshResult
 from ngm_service.engine.commands import (
     Accepted,
     ApplyGraphUpdate,
@@ -191,6 +197,8 @@ class MappingEngine:
             Overloaded: The command's queue is full, or (keyframes) device memory is above
                 ``memory_high_water``.
             NotReady: The engine is not running (not started, or shutting down).
+            UnknownKeyframe: A new graph update names keyframe ids never received (neither
+                stored nor queued); nothing is logged or applied and its seq stays free.
         """
         if not self.running:
             raise NotReady("the engine is not running")
@@ -207,6 +215,8 @@ class MappingEngine:
         with self._lock:
             if key is not None and self._is_stale(key):
                 return _resolved(Accepted(key[1], True))  # neither logged nor queued again
+            if isinstance(cmd, ApplyGraphUpdate):
+                self._check_known(cmd.update)  # before the log: a refused seq stays free
             if key is not None and self._acks_on_accept():
                 return self._accept(cmd, key)
             if key is not None and key in self._in_flight:
@@ -226,6 +236,23 @@ class MappingEngine:
         if key[0] == "graph" and self._graph_seq is not None and key[1] <= self._graph_seq:
             return True
         return key in self._accepted and not self._acks_on_accept()
+
+    def _check_known(self, upd: GraphUpdate) -> None:
+        """Refuse an update naming keyframes neither stored nor queued (caller locks); ingest
+        is FIFO, so a queued keyframe is stored before the update is applied."""
+        for name, ids in (("poses", upd.poses_W_C), ("removed", upd.removed)):
+            unknown = sorted(
+                k
+                for k in {int(k) for k in ids}
+                if ("keyframe", k) not in self._accepted and ("keyframe", k) not in self._in_flight
+            )
+            if unknown:
+                shown = ", ".join(map(str, unknown[:5]))
+                more = f" and {len(unknown) - 5} more" if len(unknown) > 5 else ""
+                raise UnknownKeyframe(
+                    f"{name}: keyframes {shown}{more} were never received by this map; graph "
+                    f"update seq {upd.seq} is refused (nothing applied; send the keyframes first)"
+                )
 
     def _mark(self, key: tuple[str, int]) -> None:
         self._accepted.add(key)
@@ -348,6 +375,8 @@ class MappingEngine:
             if state.meta.config_hash != self._config_hash:
                 logger.warning("checkpoint %s was written with other settings", state.meta.sequence)
             mapper.load_state_dict(state.checkpoint_state)
+            for kid in mapper.keyframe_ids():  # known to graph updates, resends are duplicates
+                self._mark(("keyframe", kid))
             self._worker.mark_has_data()
         for record in state.tail_records:
             if record.kind == "keyframe":

@@ -291,6 +291,10 @@ class Mapper:
             keyframe_spill_mb=kf.spill_mb,
         )
 
+    def keyframe_ids(self) -> list[int]:
+        """Ids of the stored keyframes (ascending)."""
+        return self.store.ids()
+
     # ------------------------------------------------------------------- state
     def state_dict(self) -> dict[str, Any]:
         """Everything needed to restore the map (checkpoints)."""

@@ -70,6 +70,9 @@ class SchedulingFakeMapper:
         self.calls.append(f"graph{upd.seq}")
         return _Result(seq=upd.seq)
 
+    def keyframe_ids(self) -> list[int]:
+        return sorted(self.seen)
+
     def set_frame_pose(self, T_W_C: np.ndarray, timestamp_s: float) -> None:
         self.calls.append("frame")
 

@@ -183,6 +183,19 @@ def hostile(endpoint: str, rng: random.Random) -> Payload:
     return _mutate(endpoint, msg, rng), _pack(msg)
 
 
+def unknown_keyframes(rng: random.Random, seq: int) -> Payload:
+    """A valid graph update with a new ``seq`` naming keyframe ids the map never received (in
+    ``poses`` or in ``removed``): the service must refuse it with NOT_FOUND, applying and
+    logging nothing."""
+    msg = valid("graph", seq=seq)
+    unknown = rng.sample(range(10**6, 10**9), rng.randint(1, 8))
+    if rng.random() < 0.5:
+        msg["poses"] += [{"keyframe_id": k, "T_W_C": copy.deepcopy(_EYE)} for k in unknown]
+        return "unknown_id_pose", _pack(msg)
+    msg["removed"] = unknown
+    return "unknown_id_removed", _pack(msg)
+
+
 def expected_code(endpoint: str, payload: bytes) -> ErrorCode | None:
     """The code the schema layer gives ``payload`` (None: it is a valid request)."""
     try:

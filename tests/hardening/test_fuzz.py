@@ -3,9 +3,11 @@
 Raw ``session.get`` (not ``NgmClient``, which validates before sending). Each query must get
 exactly one reply, an ``ErrorReply`` (``application/msgpack``) whose code matches the schema
 layer's verdict; semantic attacks (stale graph ``seq``, unknown keyframe ids in a stale update)
-must be acknowledged as duplicates without a change. Afterwards status still answers, the map
-(status counters, SDF at probe points) and the write-ahead log are byte-for-byte unchanged, and
-RSS grew less than 300 MB. Seeded (``NGM_FUZZ_SEED``), bounded (``NGM_FUZZ_N`` requests).
+must be acknowledged as duplicates without a change, and a new ``seq`` naming keyframe ids the
+map never received gets NOT_FOUND (and leaves the seq free). Afterwards status still answers,
+the map (status counters, SDF at probe points) and the write-ahead log are byte-for-byte
+unchanged, and RSS grew less than 300 MB. Seeded (``NGM_FUZZ_SEED``), bounded (``NGM_FUZZ_N``
+requests).
 """
 
 from __future__ import annotations
@@ -23,9 +25,16 @@ import numpy as np
 import pytest
 import zenoh
 
-from ngm_client import NgmClient
+from ngm_client import NgmClient, NgmNotFound
 from ngm_schemas import ENCODING, Ack, ErrorCode, ErrorReply, MapKeys, decode
-from tests.hardening.hostile import MODELS, _pack, expected_code, hostile_rejected, valid
+from tests.hardening.hostile import (
+    MODELS,
+    _pack,
+    expected_code,
+    hostile_rejected,
+    unknown_keyframes,
+    valid,
+)
 
 SEED = int(os.environ.get("NGM_FUZZ_SEED", "1234"))
 N_REQUESTS = int(os.environ.get("NGM_FUZZ_N", "1500"))
@@ -82,7 +91,10 @@ def _seed_map(ngm: NgmClient, frames: list[Any]) -> None:
 
 
 def _semantic(rng: random.Random) -> tuple[str, str, bytes]:
-    """Graph attacks that are valid messages: stale seqs and unknown ids in a stale update."""
+    """Graph attacks that are valid messages: stale seqs, unknown ids in a stale update (both
+    duplicates) and unknown ids in a new update (NOT_FOUND)."""
+    if rng.random() < 0.4:
+        return "graph", *unknown_keyframes(rng, seq=rng.randint(6, 10**6))
     msg = valid("graph", seq=rng.randint(0, 5))
     if rng.random() < 0.5:
         msg["poses"][0]["keyframe_id"] = rng.randint(10**6, 10**9)
@@ -151,6 +163,7 @@ def test_fuzz_every_endpoint(fuzz_service: Any, zrouter: str, zclient: Any, fram
                 continue
             err = decode(rep.err.payload.to_bytes(), ErrorReply)
             want = ErrorCode.INVALID_REQUEST if cat == "oversize_points" else None
+            want = ErrorCode.NOT_FOUND if cat.startswith("unknown_id_") else want
             want = want or expected_code(ep, payload)
             counts["error_replies"] += 1
             by_code[err.code.value] += 1
@@ -159,6 +172,7 @@ def test_fuzz_every_endpoint(fuzz_service: Any, zrouter: str, zclient: Any, fram
                 problems.append(f"{ep}/{cat}: {err.code.value} != {want}: {err.message[:80]}")
         assert ngm.status(timeout_s=10.0).ready, "status does not answer after the fuzz"
         after, wal_after, rss_after = _map_digest(ngm, probes), _wal_digest(data_dir), _rss_mb()
+        assert not ngm.update_graph(6, {0: frames[0].T_W_C}).duplicate  # refused seqs stay free
     finally:
         ngm.close()
     elapsed = time.monotonic() - t0
@@ -187,3 +201,23 @@ def test_truncations_of_one_keyframe(fuzz_service: Any, zrouter: str, zclient: A
         (rep,) = _get(session, key, data[:cut])
         assert rep.err is not None
         assert decode(rep.err.payload.to_bytes(), ErrorReply).code == ErrorCode.INVALID_REQUEST
+
+
+def test_unknown_keyframe_ids_raise_not_found(fuzz_service: Any, zrouter: str, frames) -> None:
+    """Through the client: NgmNotFound naming the first unknown ids; nothing is applied or
+    logged and the seq stays free for the corrected update."""
+    data_dir = fuzz_service.settings.storage.data_dir
+    with NgmClient.connect(zrouter, timeout_s=30.0) as ngm:
+        ngm.wait_until_ready(30.0)
+        _seed_map(ngm, frames)
+        st, wal = ngm.status(), _wal_digest(data_dir)
+        unknown = {k: frames[0].T_W_C for k in range(100, 108)}
+        with pytest.raises(NgmNotFound, match=r"poses: keyframes 100, 101, 102, 103, 104 and 3"):
+            ngm.update_graph(6, {0: frames[0].T_W_C, **unknown})
+        with pytest.raises(NgmNotFound, match=r"removed: keyframes 99 "):
+            ngm.update_graph(6, {1: frames[1].T_W_C}, removed=[99])
+        after = ngm.status()
+        assert (after.map_version, after.last_graph_seq) == (st.map_version, st.last_graph_seq)
+        assert _wal_digest(data_dir) == wal
+        assert not ngm.update_graph(6, {1: frames[1].T_W_C}).duplicate
+        assert ngm.status().last_graph_seq == 6
