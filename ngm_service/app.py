@@ -153,9 +153,11 @@ def _status_line(service: RunningService) -> str:
 
     st = service.engine.call(GetStatus(), 5.0)
     m = st.map
+    spilled = f" (in RAM {m.keyframes_in_ram}, spilled {m.keyframes_spilled})"
     return (
-        f"keyframes={m.keyframes} fields={m.fields} iterations={m.iterations} "
-        f"it/s={st.iterations_per_s:.1f} queue={st.queues.total} version={m.map_version}"
+        f"keyframes={m.keyframes}{spilled if m.keyframes_spilled else ''} fields={m.fields} "
+        f"iterations={m.iterations} it/s={st.iterations_per_s:.1f} queue={st.queues.total} "
+        f"version={m.map_version}"
     )
 
 

@@ -154,6 +154,7 @@ def status_to_wire(st: EngineStatus, **service: Any) -> StatusReply:
     points_per_s, warnings) -> ``StatusReply``."""
     m = st.map
     memory = {"field_bank": float(m.field_bank_mb), "keyframe_store": float(m.keyframe_store_mb)}
+    memory["keyframe_spill"] = float(m.keyframe_spill_mb)  # on disk (storage.keyframe_ram_mb)
     rss = _rss_mb()
     if rss is not None:
         memory["rss"] = rss

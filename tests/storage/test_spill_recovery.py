@@ -78,3 +78,27 @@ def test_capped_map_survives_restart_and_crash(tmp_path: Path) -> None:
     _assert_images(third, 7)
     assert third.train_step().touched_field_ids
     assert [p.name for p in (data / "spill").iterdir()] == [third.store.spill.path.name]
+
+
+def test_service_status_reports_the_spill(make_service, zrouter: str, frames, tmp_path) -> None:
+    """A capped service over Zenoh: the keyframe store's RAM stays bounded, the spill size is
+    in ``StatusReply.memory`` and the files are under ``<data-dir>/spill``."""
+    from ngm_client import NgmClient
+
+    per_kf_mb = 64 * 48 * 5 / 2**20
+    svc = make_service(
+        engine={"mode": "lockstep"},
+        storage={"data_dir": str(tmp_path), "keyframe_ram_mb": 3.5 * per_kf_mb},
+    )
+    with NgmClient.connect(zrouter, timeout_s=30.0) as ngm:
+        ngm.wait_until_ready(30.0)
+        for i, f in enumerate(frames):
+            ngm.add_keyframe(i, f.rgb, f.depth_m, f.intrinsics, f.T_W_C, timestamp_s=float(i))
+        st = ngm.status()
+    assert st.keyframes == len(frames) == 6
+    assert st.memory["keyframe_store"] < 3.5 * per_kf_mb + 0.01  # 3 image rows + per-slot data
+    assert st.memory["keyframe_spill"] >= 4 * per_kf_mb  # 2 resident, 4 spilled
+    m = svc.engine.call(GetStatus(), 10.0).map
+    assert (m.keyframes_in_ram, m.keyframes_spilled) == (2, 4)
+    (folder,) = (tmp_path / "spill").iterdir()
+    assert len(list(folder.glob("kf-*.npy"))) == 8
