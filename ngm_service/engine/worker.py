@@ -26,27 +26,20 @@ import queue
 import threading
 import time
 from collections import deque
-from collections.abc import Callable, Generator
-from dataclasses import dataclass, replace
+from collections.abc import Callable
+from dataclasses import dataclass
 from typing import Any
 
-import numpy as np
-
 from ngm_service.core.errors import DeadlineExceeded, NotReady
-from ngm_service.core.types import (
-    RenderResult,
-)
 from ngm_service.engine.commands import (
     ApplyGraphUpdate,
     Command,
     EngineEvent,
     EngineStatus,
-    ExtractMesh,
     IngestKeyframe,
     Lanes,
     MapperLike,
     QuerySdf,
-    RenderView,
     ResetMap,
     SaveMap,
     SetFramePose,
@@ -54,11 +47,11 @@ from ngm_service.engine.commands import (
 )
 from ngm_service.engine.config import EngineConfig
 from ngm_service.engine.map_lock import MapLock
+from ngm_service.engine.slow_jobs import SlowJob, slow_job
 
 logger = logging.getLogger(__name__)
 
 EventCallback = Callable[[EngineEvent], None]
-SlowJob = Generator[None, None, Any]
 
 
 @dataclass
@@ -118,6 +111,7 @@ class Worker:
         self.last_step_s = 0.0
         self.version = mapper.map_version
         self._last_query_s = float("-inf")
+        self._queries_running = 0
         self.started_perf_s = time.perf_counter()
         self.memory_warning: str | None = None
         """Set while device memory is above ``memory_high_water`` (read by any thread)."""
@@ -183,14 +177,19 @@ class Worker:
     def execute_fast(self, cmd: Command) -> None:
         """Run an SDF or status query and resolve its future (the caller holds the map
         lock when queries run on another thread)."""
-        self._execute(cmd, self._run_fast)
-        self.note_query()
+        self._queries_running += 1  # no new training step starts meanwhile (see below)
+        try:
+            self._execute(cmd, self._run_fast)
+        finally:
+            self._queries_running -= 1
+            self.note_query()
 
     def _holding_for_queries(self) -> bool:
-        """Query grace: right after a query, wait for the next one instead of training, unless
-        training has waited ``max_train_gap_s`` already."""
+        """Query grace: during a query (on the query thread) and right after one, wait for the
+        next one instead of training, unless training has waited ``max_train_gap_s`` already
+        (a step started now would take the CPU cores the query runs on)."""
         now = time.perf_counter()
-        if now - self._last_query_s >= self._cfg.query_grace_s:
+        if not self._queries_running and now - self._last_query_s >= self._cfg.query_grace_s:
             return False
         last_step = self.step_times[-1] if self.step_times else self.started_perf_s
         return now - last_step < self._cfg.max_train_gap_s
@@ -225,7 +224,7 @@ class Worker:
                 return False
             if not self._start(cmd):
                 return True
-            self._slow = (cmd, self._slow_job(cmd))
+            self._slow = (cmd, slow_job(self.mapper, cmd, self._cfg.render_chunk_pixels))
         cmd, job = self._slow
         try:
             with self.map_lock.write():
@@ -304,7 +303,8 @@ class Worker:
         return self.engine_status()
 
     def engine_status(self) -> EngineStatus:
-        """Counters of the map and the worker (call on the worker thread)."""
+        """Counters of the map and the worker (worker thread, or the query thread under the
+        map lock)."""
         now = time.perf_counter()
         recent = [t for t in self.step_times if now - t <= 5.0]
         span = now - recent[0] if len(recent) > 1 else 0.0
@@ -374,28 +374,6 @@ class Worker:
             return _DEFERRED
         return result
 
-    def _slow_job(self, cmd: Command) -> SlowJob:
-        if isinstance(cmd, ExtractMesh):
-            steps = getattr(self.mapper, "mesh_steps", None)
-            if steps is not None:  # a mapper that meshes in block batches, yielding between
-                return steps(cmd.voxel_size_m, cmd.bounds)
-            return _one_unit(lambda: self.mapper.mesh(cmd.voxel_size_m, cmd.bounds))
-        if isinstance(cmd, RenderView):
-            return self._render_bands(cmd)
-        raise TypeError(f"not a slow command: {type(cmd).__name__}")
-
-    def _render_bands(self, cmd: RenderView) -> SlowJob:
-        # A pinhole band of rows [v0, v0 + h) is the same camera with cy shifted by v0: exact.
-        K = cmd.intrinsics
-        rows = max(1, min(K.height, self._cfg.render_chunk_pixels // max(1, K.width)))
-        parts: list[RenderResult] = []
-        for v0 in range(0, K.height, rows):
-            if parts:
-                yield  # serve waiting fast queries between two bands
-            band = replace(K, cy=K.cy - v0, height=min(rows, K.height - v0))
-            parts.append(self.mapper.render(cmd.T_W_C, band))
-        return _stack_bands(parts)
-
     # ---- lockstep -------------------------------------------------------------------------
 
     def _lockstep_step(self) -> None:
@@ -433,16 +411,3 @@ class Worker:
 
 _DEFERRED = object()
 """Marker: the command's future is resolved later (a lockstep keyframe)."""
-
-
-def _one_unit(fn: Callable[[], Any]) -> SlowJob:
-    return fn()
-    yield  # unreachable: makes this a generator that finishes in one unit
-
-
-def _stack_bands(parts: list[RenderResult]) -> RenderResult:
-    def cat(name: str) -> np.ndarray | None:
-        arrays = [getattr(p, name) for p in parts]
-        return None if any(a is None for a in arrays) else np.concatenate(arrays, axis=0)
-
-    return RenderResult(rgb=cat("rgb"), depth_m=cat("depth_m"), normals_W=cat("normals_W"))
