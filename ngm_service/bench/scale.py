@@ -6,7 +6,8 @@ the record keeps the wall time of ingest + training (rendering the synthetic fra
 loading, timed apart), the process RSS, the field bank and keyframe store sizes and the field
 count. The first keyframe also waits for the compiled training path and is reported as
 ``warmup_s``, outside the series. The summary compares the median time per keyframe of the first
-and the last quarter of the series: a ratio near 1 means the cost does not grow with length.
+and the last quarter of the series (wall and process CPU time, the latter robust to other load on a
+shared machine): a ratio near 1 means the cost does not grow with length.
 """
 
 from __future__ import annotations
@@ -95,6 +96,7 @@ def summarise(series: list[dict[str, Any]], keyframe_every: int) -> dict[str, An
     """First- vs last-quarter median time per keyframe, their ratio, memory at both ends."""
     times = [p["frame_s"] for p in series]
     first, last = _quarter_medians(times)
+    cpu_first, cpu_last = _quarter_medians([p["cpu_s"] for p in series if "cpu_s" in p])
     out: dict[str, Any] = {
         "keyframes_timed": len(series),
         "first_quarter_median_s": first,
@@ -102,6 +104,10 @@ def summarise(series: list[dict[str, Any]], keyframe_every: int) -> dict[str, An
         "last_vs_first_ratio": (last / first) if first and last is not None else None,
         "median_keyframe_s": statistics.median(times) if times else None,
         "ms_per_frame": 1e3 * statistics.median(times) / keyframe_every if times else None,
+        # process CPU time does not grow with other load on a shared machine
+        "cpu_first_quarter_median_s": cpu_first,
+        "cpu_last_quarter_median_s": cpu_last,
+        "cpu_last_vs_first_ratio": (cpu_last / cpu_first) if cpu_first and cpu_last else None,
     }
     if series:
         for key in ("rss_mb", "bank_mb", "store_mb", "fields"):
@@ -109,13 +115,14 @@ def summarise(series: list[dict[str, Any]], keyframe_every: int) -> dict[str, An
     return out
 
 
-def _step(mapper: Any, kf: Any, iterations: int) -> tuple[float, float]:
-    t0 = time.perf_counter()
+def _step(mapper: Any, kf: Any, iterations: int) -> tuple[float, float, float]:
+    """Ingest and training wall seconds, and the process CPU seconds of both."""
+    t0, c0 = time.perf_counter(), time.process_time()
     mapper.add_keyframe(kf)
     t1 = time.perf_counter()
     for _ in range(iterations):
         mapper.train_step()
-    return t1 - t0, time.perf_counter() - t1
+    return t1 - t0, time.perf_counter() - t1, time.process_time() - c0
 
 
 def run_scale(args: argparse.Namespace) -> dict[str, Any]:
@@ -145,7 +152,7 @@ def run_scale(args: argparse.Namespace) -> dict[str, Any]:
         t0 = time.perf_counter()
         kf = _keyframe(ds[g % n], g)
         data_s += time.perf_counter() - t0
-        ingest_s, train_s = _step(mapper, kf, args.iterations_per_keyframe)
+        ingest_s, train_s, cpu_s = _step(mapper, kf, args.iterations_per_keyframe)
         if j == 0:  # compiles of the training shape run in the background: wait, keep apart
             t1 = time.perf_counter()
             mapper.bank.encoding.wait_compiled()
@@ -159,6 +166,7 @@ def run_scale(args: argparse.Namespace) -> dict[str, Any]:
                 "frame_s": ingest_s + train_s,
                 "ingest_s": ingest_s,
                 "train_s": train_s,
+                "cpu_s": cpu_s,
                 "rss_mb": rss_mb(),
                 "bank_mb": st.field_bank_mb,
                 "store_mb": st.keyframe_store_mb,

@@ -98,26 +98,31 @@ def training_speed(settings: Any, device: Any, steps: int, warmup: int) -> dict[
 
 
 def ingest_speed(settings: Any, device: Any, keyframes: int) -> dict[str, Any]:
-    """``Mapper.add_keyframe`` wall time of 640x480 keyframes yawing round a box room."""
+    """``Mapper.add_keyframe`` wall and process-CPU time of 640x480 keyframes yawing round a box
+    room. One untimed keyframe into a throw-away mapper first, so that lazy imports and first-use
+    allocations are not charged to the timed ones."""
     from ngm_service.engine.mapper import Mapper
     from ngm_service.training.bench_step import box_room_keyframes
 
     if keyframes < 2:
         raise ValueError(f"ingest keyframes must be >= 2 (first one apart), got {keyframes}")
+    frames = box_room_keyframes(keyframes, 640, 480)
+    Mapper.from_settings(settings, device).add_keyframe(frames[0])
     mapper = Mapper.from_settings(settings, device)
-    ms, added = [], []
-    for kf in box_room_keyframes(keyframes, 640, 480):
-        t0 = time.perf_counter()
+    ms, cpu_ms, added = [], [], []
+    for kf in frames:
+        t0, c0 = time.perf_counter(), time.process_time()
         res = mapper.add_keyframe(kf)
         ms.append(1e3 * (time.perf_counter() - t0))
+        cpu_ms.append(1e3 * (time.process_time() - c0))
         added.append(len(res.fields_added))
-    rest = ms[1:]
     return {
         "keyframes": keyframes,
         "first_ms": ms[0],
         "first_fields_added": added[0],
-        "median_ms": statistics.median(rest),
-        "max_ms": max(rest),
+        "median_ms": statistics.median(ms[1:]),
+        "max_ms": max(ms[1:]),
+        "median_cpu_ms": statistics.median(cpu_ms[1:]),
         "fields": mapper.status().fields,
     }
 

@@ -10,6 +10,7 @@ import sys
 from pathlib import Path
 from types import ModuleType
 
+import numpy as np
 import pytest
 
 pytest.importorskip("matplotlib")
@@ -25,6 +26,99 @@ def _report() -> ModuleType:
     mod = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(mod)
     return mod
+
+
+def _loop_record() -> dict:
+    """A loop record with the fields ``ngm-bench loop`` writes (values made up, tmp dirs only)."""
+    timeline = [
+        {"keyframe": k, "phase": "drifted", "ours": 0.8, "single_field": 0.5, "tsdf": 0.7}
+        for k in (10, 20)
+    ]
+    timeline += [
+        {"keyframe": 30, "phase": "after_update", "ours": 0.9, "single_field": 0.4, "tsdf": 0.6},
+        {"keyframe": 30, "phase": "after_steps", "ours": 0.92, "single_field": 0.45, "tsdf": 0.95},
+    ]
+    return {
+        "bench": "loop",
+        "scene": "synthetic:apartment?frames=31",
+        "profile": "cpu",
+        "device": "cpu",
+        "update_apply_ms": 1.25,
+        "ours": {"f1_gt": 0.93, "f1_drifted": 0.61, "f1_after_update": 0.9}
+        | {"f1_after_steps": 0.92, "steps_after": 40, "after_steps_s": 12.0}
+        | {"ratio_after_update_vs_gt": 0.9677, "train_s": 50.0},
+        "tsdf": {"voxel_m": 0.02, "f1_gt": 0.96, "f1_ghosted": 0.6, "f1_reintegrated": 0.95}
+        | {"reintegrate_s": 4.5},
+        "single_field": {"f1_gt": 0.7, "f1_after_update": 0.4, "f1_equal_time": 0.45}
+        | {"recover_s": 321.0, "curve": [[0.0, 0.4], [12.0, 0.45], [321.0, 0.67]]},
+        "timeline": timeline,
+        "time_to_consistent_ratio": 3600.0,
+        "loop_frame": 30,
+    }
+
+
+def _speed_record() -> dict:
+    training = {"fields_per_step": 8, "rays_per_field": 512, "points": 98304}
+    training |= {"step_ms": 250.0, "points_per_s": 393216.0, "update_ms": 200.0}
+    training |= {"step_cpu_ms": 400.0, "compile_active": True, "threads": 2}
+    profile = {
+        "device": "cpu",
+        "training": training,
+        "ingest_640x480": {"keyframes": 8, "first_ms": 900.0, "first_fields_added": 16}
+        | {"median_ms": 280.0, "median_cpu_ms": 250.0, "max_ms": 400.0, "fields": 30},
+        "memory_per_field": {"params_kib": 516.6, "moments_kib": 1033.3, "slot_kib": 1550.2}
+        | {"slot_mb": 1.5138},
+    }
+    graph = [
+        {"fields": n, "keyframes": 200, "updates": 10, "moved": n, "median_ms": ms}
+        | {"min_ms": ms / 2, "max_ms": ms * 2}
+        for n, ms in ((100, 4.0), (1000, 14.0), (10000, 27.0))
+    ]
+    surface = [
+        {"scene": "replica:office0", "fields": 55, "gt_area_m2": 101.2, "fields_per_m2": 0.5436}
+        | {"mb_per_m2": {"cpu": 0.8228}}
+    ]
+    return {"bench": "speed", "device": "cpu", "profiles": {"cpu": profile}} | {
+        "graph_update": graph,
+        "surface": surface,
+    }
+
+
+def _scale_record() -> dict:
+    series = [
+        {"keyframe": k, "frame": 5 * k, "frame_s": 1.0 + 0.01 * (k % 3), "ingest_s": 0.1}
+        | {"train_s": 0.9, "cpu_s": 0.5 if k <= 10 else 0.6, "rss_mb": 1200 + k}
+        | {"bank_mb": 400.0, "store_mb": 0.5 * k}
+        | {"fields": min(150, 10 * k)}
+        for k in range(1, 41)
+    ]
+    from ngm_service.bench.scale import summarise
+
+    return {
+        "bench": "scale",
+        "scene": "synthetic:apartment?frames=200",
+        "profile": "cpu",
+        "device": "cpu",
+        "frames_per_lap": 200,
+        "laps": 1,
+        "keyframe_every": 5,
+        "iterations_per_keyframe": 3,
+        "truncated": False,
+        "summary": summarise(series, 5),
+        "series": series,
+    }
+
+
+def _query_record() -> dict:
+    from ngm_service.transport.bench_query import _percentiles
+
+    rng = np.random.default_rng(0)
+    ingest = {"paced": _percentiles(rng.uniform(5, 20, 30))}
+    sdf = {"1": _percentiles(rng.uniform(2, 30, 200)), "1000": _percentiles([4.0] * 20)}
+    return {"endpoint": "tcp/127.0.0.1:7447", "device": "cpu", "mode": "continuous"} | {
+        "ingest_640x480": ingest,
+        "sdf": sdf,
+    }
 
 
 def _fill(results: Path) -> None:
@@ -44,28 +138,28 @@ def _fill(results: Path) -> None:
     append_result(
         "tsdf",
         loop
-        | {"method": "tsdf", "f1_drifted": 0.6, "f1_after_update": 0.6}
+        | {"method": "tsdf", "voxel_m": 0.04, "f1_drifted": 0.6, "f1_after_update": 0.6}
         | {"f1_reintegrated": 0.95, "reintegrate_s": 12.5, "device": "cpu"},
         results,
     )
-    append_result(
-        "loop",
-        loop | {"method": "ours", "f1_drifted": 0.6, "f1_after_update": 0.9, "update_s": 0.01},
-        results,
-    )
-    append_result("query", {"n_points": 1000, "p50_ms": 2.0, "latencies_ms": [1, 2, 2, 3]}, results)
-    scale = [{"n_frames": n, "ms_per_frame": 50.0 + n / 1000} for n in (100, 200, 400)]
-    append_result(
-        "scale", {"method": "ours", "scene": "synthetic:apartment", "series": scale}, results
-    )
+    append_result("loop", _loop_record(), results)
+    append_result("speed", _speed_record(), results)
+    append_result("query", _query_record(), results)
+    append_result("scale", _scale_record(), results)
 
 
-def test_empty_results_say_not_measured_and_do_not_crash(tmp_path: Path) -> None:
+def test_empty_results_say_not_run_yet_and_do_not_crash(tmp_path: Path) -> None:
     results = tmp_path / "results"
     results.mkdir()
     (results / "2026-01-01-broken.json").write_text("{not json")
     text = _report().build_report(results, tmp_path / "docs" / "benchmarks.md")
-    assert text.count("Not measured yet") == 6
+    for command in ("ngm-bench quality --scene SCENE", "ngm-bench loop", "ngm-bench speed"):
+        assert f"_Not run yet: `{command}`._" in text
+    for command in ("ngm-bench query --connect ENDPOINT", "ngm-bench scale"):
+        assert f"_Not run yet: `{command}`._" in text
+    assert "_Not run yet: `bash benchmarks/gpu_check.sh`._" in text
+    assert text.count("Not run yet") == 6
+    assert "no GPU was lent" in text
     assert (tmp_path / "docs" / "benchmarks.md").read_text() == text
     assert not list((tmp_path / "docs" / "img").glob("*.png"))
 
@@ -83,16 +177,44 @@ def test_full_report_has_tables_provenance_and_plots(tmp_path: Path) -> None:
     assert (
         "| replica:office0 | tsdf | 2 cm | – | 200 | 0.985 | – | – | 8 |" in text
     )  # the newest record wins
-    assert "0.98 |" not in text
+    assert "| 0.98 |" not in text
     assert "| replica:office0 | ours | cpu | gt | 100 | 0.95 | – | – | 400 |" in text
     assert "| scene | method | profile / voxel | poses | frames | F1@5cm |" in text
-    assert "| synthetic:apartment | tsdf | – | – | 0.6 | 0.6 | 0.95 | 12.5 |" in text
     assert "`ngm-bench quality --profile cpu`" in text and "- Machine: " in text
-    assert "; device: cpu" in text and "Not measured yet" in text  # speed and GPU check
-    assert "12.5" in text and "Loop closure" in text
-    for png in ("f1_vs_time", "loop_f1", "query_latency", "scale"):
+    assert "; device: cpu" in text and "Not run yet" in text  # GPU check only
+    assert text.count("Not run yet") == 1 and "no GPU was lent" in text
+    # loop closure: F1 of the three methods, then ours immediate vs TSDF vs single field
+    assert (
+        "| synthetic:apartment?frames=31 | cpu | 0.93 | 0.61 | 0.9 | 0.92 (40 steps) | 0.7 | 0.4"
+        " | 0.45 | 2 cm | 0.96 | 0.6 | 0.95 |" in text
+    )
+    assert "| synthetic:apartment?frames=31 | 1.25 | 4.5 | 321 | 3600 | 0.968 | 50 |" in text
+    assert "| synthetic:apartment | 4 cm | – | 0.6 | 0.6 | 0.95 | 12.5 | – |" in text  # TSDF only
+    # speed: training, ingest, graph update, memory per field and per m²
+    assert "| cpu | cpu | 8 x 512 | 98304 | 250 | 393216 | 200 | 400 | yes | 2 |" in text
+    assert "| cpu | 900 | 16 | 280 | 250 | 400 |" in text
+    assert "| 10000 | 200 | 10000 | 27 | 13.5 | 54 |" in text
+    assert "| cpu | 516.6 | 1033.3 | 1550.2 |" in text
+    assert "| replica:office0 | 55 | 101.2 | 0.544 | 0.823 |" in text
+    # query percentiles from the nested records; scale summary
+    assert "| SDF 1000 points | continuous on cpu | 20 | 4 | 4 |" in text
+    assert (
+        "| synthetic:apartment?frames=200 | cpu | 200 x 1 | 5 | 3 | 40 | 1.01 | 1.01 | 1 | 1.2 |"
+        in text
+    )
+    assert "| 10 → 150 | 1201 → 1240 |" in text
+    for png in ("f1_vs_time", "loop_f1", "graph_update", "query_latency", "scale"):
         assert f"](img/{png}.png)" in text
-        assert (out.parent / "img" / f"{png}.png").stat().st_size > 1000
+        size = (out.parent / "img" / f"{png}.png").stat().st_size
+        assert 5_000 < size < 200_000, (png, size)
+
+
+def test_query_histograms_count_every_request() -> None:
+    rec = _query_record()
+    for lat in [*rec["sdf"].values(), *rec["ingest_640x480"].values()]:
+        hist = lat["histogram"]
+        assert sum(hist["counts"]) == lat["n"] and len(hist["edges"]) == len(hist["counts"]) + 1
+        assert hist["edges"][0] <= lat["p50_ms"] <= hist["edges"][-1]
 
 
 def test_results_files_are_plain_json_lists(tmp_path: Path) -> None:

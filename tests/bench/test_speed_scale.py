@@ -48,6 +48,7 @@ def test_speed_record_structure_and_results_file(tmp_path, tiny, capsys):
     ingest = cpu["ingest_640x480"]
     assert ingest["keyframes"] == 2 and ingest["first_fields_added"] > 0
     assert ingest["fields"] >= ingest["first_fields_added"] and ingest["median_ms"] > 0
+    assert ingest["median_cpu_ms"] > 0
     mem = cpu["memory_per_field"]
     # float32 table 4 levels x 2 features x 2^8 = 8 KiB; MLP 8 -> 32 -> 4: 420 floats
     assert mem["params_kib"] == pytest.approx(8 + (32 * 8 + 32 + 4 * 32 + 4) * 4 / 1024)
