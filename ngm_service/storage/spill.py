@@ -49,6 +49,7 @@ class SpillFolder:
         self._max_open = max(1, int(max_open))
         self._maps: OrderedDict[tuple[int, str], np.ndarray] = OrderedDict()
         self._bytes: dict[int, int] = {}
+        self._total_bytes = 0  # kept, not summed: status reads it from another thread
         self._finalizer = weakref.finalize(self, _remove, self.path, lock_fd)
 
     def __contains__(self, keyframe_id: object) -> bool:
@@ -60,7 +61,7 @@ class SpillFolder:
     @property
     def bytes_on_disk(self) -> int:
         """Bytes of every spill file (headers included)."""
-        return sum(self._bytes.values())
+        return self._total_bytes
 
     def write(self, keyframe_id: int, rgb: np.ndarray, depth_q: np.ndarray) -> None:
         """Store a keyframe's uint8 ``[H, W, 3]`` colour and int16 ``[H, W]`` depth.
@@ -75,7 +76,9 @@ class SpillFolder:
                 np.save(self._file(kid, kind), np.ascontiguousarray(image), allow_pickle=False)
         except OSError as exc:
             raise Overloaded(f"cannot spill keyframe {kid} to {self.path}: {exc}") from None
-        self._bytes[kid] = sum(self._file(kid, k).stat().st_size for k in ("rgb", "depth"))
+        size = sum(self._file(kid, k).stat().st_size for k in ("rgb", "depth"))
+        self._total_bytes += size - self._bytes.get(kid, 0)
+        self._bytes[kid] = size
 
     def read(self, keyframe_id: int) -> tuple[np.ndarray, np.ndarray]:
         """``(rgb, depth_q)`` of a spilled keyframe, read whole."""
@@ -100,7 +103,9 @@ class SpillFolder:
         """Remove a keyframe's files (no error if it has none)."""
         kid = int(keyframe_id)
         self._forget_maps(kid)
-        if self._bytes.pop(kid, None) is not None:
+        size = self._bytes.pop(kid, None)
+        if size is not None:
+            self._total_bytes -= size
             for kind in ("rgb", "depth"):
                 self._file(kid, kind).unlink(missing_ok=True)
 
@@ -113,6 +118,7 @@ class SpillFolder:
         """Remove the folder and release its lock (idempotent)."""
         self._maps.clear()
         self._bytes.clear()
+        self._total_bytes = 0
         self._finalizer()
 
     def _file(self, keyframe_id: int, kind: str) -> Path:
@@ -130,8 +136,11 @@ def sweep_stale(root: Path) -> list[Path]:
         try:
             fd = os.open(folder / _LOCK, os.O_RDWR)
         except FileNotFoundError:  # no lock file: being created now, or a crash right then
-            if time.time() - folder.stat().st_mtime < _YOUNG_S:
-                continue
+            try:
+                if time.time() - folder.stat().st_mtime < _YOUNG_S:
+                    continue
+            except OSError:
+                continue  # gone meanwhile
             fd = None
         except OSError:
             continue
