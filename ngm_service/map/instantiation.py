@@ -17,15 +17,41 @@ from torch import Tensor
 from ngm_service.map.anchoring import Anchors
 from ngm_service.map.field_bank import FieldBank
 
+_GROUP = 64
+"""Consecutive points tested together first (raster order keeps them close)."""
+_KEY_BITS = 21
+_KEY_OFFSET = 1 << (_KEY_BITS - 1)
+
 
 def uncovered_mask(points_W: np.ndarray, centers_W: np.ndarray, radius_m: float) -> np.ndarray:
-    """``[P]`` bool: no centre lies within ``radius_m`` of the point."""
+    """``[P]`` bool: no centre lies within ``radius_m`` of the point (exact).
+
+    A keyframe has ~300k points and all but a few are covered once its area is mapped, so
+    runs of ``_GROUP`` consecutive points are decided together where their bounding sphere lies
+    wholly inside (or wholly outside) the nearest field; only the runs that straddle a field
+    boundary are tested point by point (5-10x fewer kd-tree queries).
+    """
+    n = points_W.shape[0]
     if centers_W.shape[0] == 0:
-        return np.ones(points_W.shape[0], bool)
+        return np.ones(n, bool)
     from scipy.spatial import cKDTree
 
-    dist, _ = cKDTree(centers_W).query(points_W, k=1, distance_upper_bound=radius_m)
-    return ~(dist <= radius_m)
+    tree = cKDTree(centers_W)
+    whole = n // _GROUP * _GROUP  # the tail run (< _GROUP points) is tested point by point
+    runs = points_W[:whole].reshape(-1, _GROUP, 3)
+    centre = runs.mean(axis=1)
+    # 1 mm of slack absorbs rounding: a run near the boundary is tested point by point
+    spread = np.sqrt(np.square(runs - centre[:, None]).sum(axis=2).max(axis=1)) + 1e-3
+    dist, _ = tree.query(centre, k=1)
+    inside, outside = dist + spread <= radius_m, dist - spread > radius_m
+    mask = np.ones(n, bool)
+    mask[:whole] = np.repeat(outside, _GROUP)
+    unsure = np.ones(n, bool)
+    unsure[:whole] = ~np.repeat(inside | outside, _GROUP)
+    if unsure.any():
+        d_pt, _ = tree.query(points_W[unsure], k=1, distance_upper_bound=radius_m)
+        mask[unsure] = ~(d_pt <= radius_m)
+    return mask
 
 
 def grid_cells(points_W: np.ndarray, cell_m: float, shift_m: np.ndarray) -> np.ndarray:
@@ -51,12 +77,25 @@ def new_field_centers(
     unc = points_W[uncovered_mask(points_W, centers_W, radius_m)]
     if unc.shape[0] == 0:
         return np.zeros((0, 3))
-    cells = np.unique(grid_cells(unc, g, shift_m), axis=0)
+    cells = _unique_cells(grid_cells(unc, g, shift_m))
     if centers_W.shape[0]:
         occupied = np.unique(grid_cells(centers_W, g, shift_m), axis=0)
         keep = ~_rows_in(cells, occupied)
         cells = cells[keep]
     return (cells + 0.5) * g - shift_m
+
+
+def _unique_cells(cells: np.ndarray) -> np.ndarray:
+    """Distinct rows of int64 ``[P, 3]`` cell indices (|index| < 2^20: a 1-D key sort, ~5x
+    faster than ``np.unique(axis=0)``)."""
+    if cells.shape[0] == 0 or np.abs(cells).max() >= _KEY_OFFSET:
+        return np.unique(cells, axis=0)
+    c = cells + _KEY_OFFSET
+    key = (c[:, 0] << (2 * _KEY_BITS)) | (c[:, 1] << _KEY_BITS) | c[:, 2]
+    u = np.unique(key)
+    mask = (1 << _KEY_BITS) - 1
+    out = np.stack([u >> (2 * _KEY_BITS), (u >> _KEY_BITS) & mask, u & mask], axis=1)
+    return out - _KEY_OFFSET
 
 
 def _rows_in(a: np.ndarray, b: np.ndarray) -> np.ndarray:

@@ -198,7 +198,8 @@ def observed_fields(
     valid = torch.nonzero(((depth > lo) & (depth <= hi)).reshape(-1), as_tuple=True)[0]
     if ids.numel() == 0 or valid.numel() == 0:
         return torch.zeros(0, dtype=torch.long, device=bank.device)
-    pick = valid[torch.randperm(valid.numel(), generator=generator)[:n_pixels]]
+    # with replacement: a full permutation of ~300k pixels costs more than the rest together
+    pick = valid[torch.randint(0, valid.numel(), (n_pixels,), generator=generator)]
     W = depth.shape[1]
     v, u = (pick // W).float(), (pick % W).float()
     intr = torch.tensor([intrinsics.fx, intrinsics.fy, intrinsics.cx, intrinsics.cy])

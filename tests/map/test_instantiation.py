@@ -10,7 +10,12 @@ import torch
 from ngm_service.map.anchoring import Anchors
 from ngm_service.map.config import EncodingConfig, MapConfig
 from ngm_service.map.field_bank import FieldBank
-from ngm_service.map.instantiation import grid_cells, instantiate_fields, new_field_centers
+from ngm_service.map.instantiation import (
+    grid_cells,
+    instantiate_fields,
+    new_field_centers,
+    uncovered_mask,
+)
 
 
 def make() -> tuple[FieldBank, Anchors]:
@@ -70,3 +75,18 @@ def test_never_a_new_centre_in_an_occupied_cell() -> None:
     out = new_field_centers(pts, centers, 0.9, shift)
     g = 2 * 0.9 / math.sqrt(3)
     np.testing.assert_allclose(out, (np.floor(pts[1:] / g) + 0.5) * g)
+
+
+def test_uncovered_mask_equals_brute_force_near_field_boundaries() -> None:
+    """The run-wise shortcut decides exactly like a per-point distance test, also for runs that
+    straddle a field's sphere and for a tail shorter than a run."""
+    rng = np.random.default_rng(3)
+    centers = rng.uniform(-2, 2, (7, 3))
+    # raster-like runs: smooth lines of points crossing sphere boundaries, plus scattered ones
+    t = np.linspace(0, 1, 4000)[:, None]
+    lines = np.concatenate([a + t * (b - a) for a, b in rng.uniform(-3, 3, (5, 2, 3))])
+    points = np.concatenate([lines, rng.uniform(-3, 3, (1037, 3))])
+    dist = np.linalg.norm(points[:, None] - centers[None], axis=2).min(axis=1)
+    want = ~(dist <= 1.0)
+    assert want.any() and not want.all()
+    np.testing.assert_array_equal(uncovered_mask(points, centers, 1.0), want)

@@ -20,9 +20,7 @@ def make_bank(kind: str, compile_mode: str = "off", levels: int = 16) -> FieldBa
     bank.add_fields(centers, [0, 0, 1, 1, 2])
     # rotated fields: pair inference must apply each field's full pose, not just the centre
     angle = torch.tensor(0.7)
-    R = torch.tensor(
-        [[angle.cos(), -angle.sin(), 0], [angle.sin(), angle.cos(), 0], [0, 0, 1.0]]
-    )
+    R = torch.tensor([[angle.cos(), -angle.sin(), 0], [angle.sin(), angle.cos(), 0], [0, 0, 1.0]])
     T = bank.T_W_F[2].clone()
     T[:3, :3] = R
     bank.set_poses(torch.tensor([2]), T[None])
