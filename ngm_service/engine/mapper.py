@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Generator
+from contextlib import AbstractContextManager, nullcontext
 from dataclasses import dataclass
 from typing import Any
 
@@ -29,7 +30,7 @@ from ngm_service.core.types import (
 from ngm_service.map.anchoring import Anchors
 from ngm_service.map.config import MapConfig
 from ngm_service.map.field_bank import FieldBank
-from ngm_service.map.instantiation import instantiate_fields
+from ngm_service.map.instantiation import add_planned_fields, plan_fields
 from ngm_service.map.neighbours import FieldIndex
 from ngm_service.queries.config import QueryConfig
 from ngm_service.queries.mesh import MeshCache, extract_mesh_steps
@@ -142,10 +143,10 @@ class Mapper:
         kid = int(kf.keyframe_id)
         if kid in self.store:
             return IngestResult(kid, (), True)
-        self.store.add(kf)
+        # The heavy parts only read the map and run outside the write guard, so that queries
+        # on another thread wait only for the short changes.
         T_W_C = np.asarray(kf.T_W_C, np.float64)
         depth = np.asarray(kf.depth_m, np.float32)
-        self.anchors.add_keyframe(kid, T_W_C, depth, kf.intrinsics)
         it = kf.intrinsics
         intr = torch.tensor([it.fx, it.fy, it.cx, it.cy], dtype=torch.float64)
         points_W = backproject_depth(
@@ -155,12 +156,20 @@ class Mapper:
             self.map_cfg.min_depth_m,
             self.map_cfg.max_depth_m,
         )
-        new_ids = instantiate_fields(self.bank, self.anchors, kid, points_W, self._rng)
-        self.trainer.on_fields_added(new_ids)
-        self._observed = observed_fields(self.bank, T_W_C, depth, it).cpu()
-        self.mesh_cache.mark_dirty(np.concatenate([new_ids.cpu().numpy(), self._observed]))
-        self._last_camera = (it, depth)
-        self.map_version += 1
+        seen = self.anchors.observed_by(T_W_C, depth, it)  # existing fields it observes
+        centers = plan_fields(self.bank, points_W, self._rng)
+        with self._guard():
+            self.store.add(kf)
+            self.anchors.add_keyframe(kid, T_W_C)
+            self.anchors.observe(kid, seen)  # closest rule: adopt the fields it is closer to
+            new_ids = add_planned_fields(self.bank, self.anchors, kid, centers)
+            self.trainer.on_fields_added(new_ids)
+        observed = observed_fields(self.bank, T_W_C, depth, it).cpu()
+        with self._guard():
+            self._observed = observed
+            self.mesh_cache.mark_dirty(np.concatenate([new_ids.cpu().numpy(), observed]))
+            self._last_camera = (it, depth)
+            self.map_version += 1
         return IngestResult(kid, tuple(int(i) for i in new_ids.tolist()), False)
 
     def apply_graph_update(self, upd: GraphUpdate) -> GraphResult:
@@ -200,6 +209,9 @@ class Mapper:
     def observed_field_ids(self) -> torch.Tensor:
         """Fields seen in the current frame (what the trainer samples preferentially)."""
         return self._observed
+
+    def _guard(self) -> AbstractContextManager:
+        return self.write_guard() if self.write_guard is not None else nullcontext()
 
     # ---------------------------------------------------------------- training
     def train_step(self) -> StepReport:

@@ -27,6 +27,7 @@ import threading
 import time
 from collections import deque
 from collections.abc import Callable
+from contextlib import nullcontext
 from dataclasses import dataclass
 from typing import Any
 
@@ -247,7 +248,10 @@ class Worker:
             cmd = self._lanes.ingest.get_nowait()
         except queue.Empty:
             return frame is not None
-        with self.map_lock.write():
+        # A mapper with a write guard holds the lock itself, only around the short changes of
+        # a keyframe's ingest (its back-projection and field planning take longer).
+        own_guard = isinstance(cmd, IngestKeyframe) and getattr(self.mapper, "write_guard", None)
+        with nullcontext() if own_guard else self.map_lock.write():
             self._execute(cmd, self._run_ingest)
         return True
 

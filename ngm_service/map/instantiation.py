@@ -123,15 +123,38 @@ def instantiate_fields(
     Returns:
         ``[n]`` long ids of the new fields.
     """
+    return add_planned_fields(bank, anchors, keyframe_id, plan_fields(bank, points_W, rng))
+
+
+def plan_fields(
+    bank: FieldBank, points_W: Tensor | np.ndarray, rng: np.random.Generator
+) -> np.ndarray:
+    """Centres of the fields a keyframe's points need (reads the bank, changes nothing).
+
+    Args:
+        bank: Field bank (its live centres cover points already).
+        points_W: ``[P, 3]`` world points back-projected from the keyframe's valid depth.
+        rng: Draws the grid shift.
+
+    Returns:
+        ``[n, 3]`` float64 centres.
+    """
     p = torch.as_tensor(points_W).detach().cpu().double().numpy().reshape(-1, 3)
     p = p[np.isfinite(p).all(axis=1)]
     radius = bank.radius_m
     shift = rng.uniform(0.0, 2.0 * radius / math.sqrt(3.0), size=3)
-    ids_alive = bank.alive_ids()
-    centers = bank.centers_W()[ids_alive].cpu().double().numpy()
-    new_c = new_field_centers(p, centers, radius, shift)
-    if new_c.shape[0] == 0:
+    centers = bank.centers_W()[bank.alive_ids()].cpu().double().numpy()
+    return new_field_centers(p, centers, radius, shift)
+
+
+def add_planned_fields(
+    bank: FieldBank, anchors: Anchors, keyframe_id: int, centers_W: np.ndarray
+) -> Tensor:
+    """Create fields at ``centers_W [n, 3]`` (from :func:`plan_fields`) with parent
+    ``keyframe_id``; returns their ids."""
+    if centers_W.shape[0] == 0:
         return torch.zeros(0, dtype=torch.long, device=bank.device)
-    ids = bank.add_fields(torch.from_numpy(new_c).float(), [int(keyframe_id)] * new_c.shape[0])
+    n = centers_W.shape[0]
+    ids = bank.add_fields(torch.from_numpy(centers_W).float(), [int(keyframe_id)] * n)
     anchors.attach(ids)
     return ids
