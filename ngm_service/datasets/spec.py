@@ -118,6 +118,7 @@ def _open_synthetic(target: str, opts: dict[str, str], spec: str) -> Dataset:
         "fx": float,
         "fps": float,
         "rooms": int,
+        "laps": float,
     }
     return SyntheticDataset(target or "room", **coerce_options(opts, schema, spec))
 

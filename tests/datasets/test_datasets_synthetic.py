@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import trimesh
+from scipy.spatial import cKDTree
 
 from ngm_service.datasets import open_dataset
 from ngm_service.datasets.se3 import inv, rotation_angle_deg
@@ -94,3 +95,46 @@ def test_kinect_noise_is_off_by_default_deterministic_and_depth_dependent() -> N
     e_far = np.abs(kinect_noise(far, 0, 0) - 4.0)[kinect_noise(far, 0, 0) > 0].std()
     assert e_far > 3 * e_near
     assert not kinect_noise(np.full((4, 4), 0.2, np.float32), 0, 0).any()  # below min range
+
+
+@pytest.mark.parametrize("rooms", [2, 3])
+def test_small_apartments_join_their_rooms_in_a_ring_the_loop_visits(rooms: int) -> None:
+    ds = open_dataset(f"synthetic:apartment?rooms={rooms}&seed=1&frames=120&{SMALL}")
+    layout = ds.scene.layout
+    assert len(layout.rooms) == rooms and len(layout.doors) == rooms
+    assert ds.name == f"synthetic/apartment{rooms}-seed1" and ds.is_loop
+    P = ds.poses_W_C
+    last_to_first = inv(P[-1]) @ P[0]
+    assert np.linalg.norm(last_to_first[:3, 3]) < 0.1
+    xy = P[:, :2, 3]
+    for room in layout.rooms:
+        inside = (xy[:, 0] > room.x0) & (xy[:, 0] < room.x1)
+        inside &= (xy[:, 1] > room.y0) & (xy[:, 1] < room.y1)
+        assert inside.sum() > 15
+    surface, _ = trimesh.sample.sample_surface_even(ds.scene.mesh, 50_000, seed=0)
+    gap = cKDTree(surface).query(P[:, :3, 3])[0].min()
+    assert gap > 0.4  # the camera never grazes a wall, a door jamb or furniture
+    assert (ds[60].depth_m > 0.3).all()
+
+
+def test_four_rooms_is_the_default_apartment_and_rooms_is_apartment_only() -> None:
+    default = make_scene("apartment", seed=3)
+    four = make_scene("apartment", seed=3, rooms=4)
+    assert np.array_equal(default.vertices, four.vertices) and default.name == four.name
+    with pytest.raises(ValueError, match="rooms=5"):
+        make_scene("apartment", seed=3, rooms=5)
+    with pytest.raises(ValueError, match="rooms=2"):
+        open_dataset("synthetic:room?rooms=2")
+
+
+def test_extra_laps_repeat_the_loop_and_only_whole_laps_are_loops() -> None:
+    one = open_dataset(f"synthetic:apartment?rooms=2&frames=40&{SMALL}")
+    more = open_dataset(f"synthetic:apartment?rooms=2&frames=40&laps=1.5&{SMALL}")
+    two = open_dataset(f"synthetic:apartment?rooms=2&frames=40&laps=2&{SMALL}")
+    assert (len(one), len(more), len(two)) == (40, 60, 80)
+    assert np.allclose(more.poses_W_C[:40], one.poses_W_C)
+    assert np.allclose(more.poses_W_C[40:], one.poses_W_C[:20])
+    assert np.all(np.diff(more.timestamps_s) > 0)
+    assert one.is_loop and two.is_loop and not more.is_loop
+    with pytest.raises(ValueError, match="laps"):
+        open_dataset("synthetic:apartment?laps=0.5")

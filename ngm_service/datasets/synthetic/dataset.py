@@ -26,6 +26,11 @@ class SyntheticDataset(SequenceDataset):
             four rooms that returns to its start).
         seed: Scene and path seed.
         frames: Number of frames along one loop.
+        rooms: Apartment only: 4 (default), 3 or 2 smaller rooms in a ring.
+        laps: Times round the loop (``round(frames * laps)`` frames at the same spacing; the
+            frames of a later lap repeat the poses of the first). Only whole laps end where
+            they started (``is_loop``); for a partial extra lap pass the loop frame to the SLAM
+            simulator (``SlamSimConfig(loop_frame=frames - 1)``).
         width: Image width.
         height: Image height.
         fx: Focal length in pixels (fx = fy); default ``525 * width / 640``.
@@ -41,6 +46,8 @@ class SyntheticDataset(SequenceDataset):
         *,
         seed: int = 0,
         frames: int | None = None,
+        rooms: int | None = None,
+        laps: float = 1.0,
         width: int = 640,
         height: int = 480,
         fx: float | None = None,
@@ -49,17 +56,20 @@ class SyntheticDataset(SequenceDataset):
     ) -> None:
         self.kind = kind
         self.seed = int(seed)
-        self.scene: SyntheticScene = make_scene(kind, self.seed)
+        self.scene: SyntheticScene = make_scene(kind, self.seed, rooms)
         n = int(frames if frames is not None else (200 if kind == "room" else 300))
         if n < 1:
             raise ValueError(f"frames must be >= 1, got {n}")
+        if not laps >= 1.0:
+            raise ValueError(f"laps must be >= 1, got {laps}")
+        self.is_loop = float(laps).is_integer()
         self.name = f"synthetic/{self.scene.name}"
         f = float(fx) if fx is not None else 525.0 * width / 640.0
         self._intrinsics = Intrinsics(
             f, f, (width - 1) / 2.0, (height - 1) / 2.0, int(width), int(height)
         )
-        self._poses_W_C = self.scene.path.poses(n)
-        self._timestamps_s = np.arange(n, dtype=np.float64) / fps
+        self._poses_W_C = self.scene.path.poses(n, laps)
+        self._timestamps_s = np.arange(len(self._poses_W_C), dtype=np.float64) / fps
         self.noise = bool(noise)
         self._caster = None
         self._mesh_path: Path | None = None

@@ -116,3 +116,53 @@ def apartment_layout(rng: np.random.Generator) -> Layout:
         door(1, r, 0.0, c - t / 2),  # 3 <-> 0, wall y = r, west half
     ]
     return Layout(rooms, doors, height, t, ring=[(0, 0), (1, 1), (2, 2), (3, 3)])
+
+
+def _door(rng: np.random.Generator, axis: int, at: float, lo: float, hi: float, margin: float):
+    width = float(rng.uniform(0.9, 1.0))
+    m = float(rng.uniform(lo + margin + width / 2, hi - margin - width / 2))
+    return Door(axis, at, m - width / 2, m + width / 2, float(rng.uniform(2.0, 2.2)))
+
+
+def two_room_layout(rng: np.random.Generator) -> Layout:
+    """Two small rooms side by side (3-3.8 m wide, 4.2-5 m deep) and two doors in the shared
+    wall, one in its south half and one in its north half: the smallest ring of rooms.
+
+    Room order: 0 = west, 1 = east; door 0 (south) leads 0 -> 1, door 1 (north) leads back.
+    """
+    t = 0.1
+    w0, w1 = rng.uniform(3.0, 3.8, 2)
+    depth = float(rng.uniform(4.2, 5.0))
+    height = float(rng.uniform(2.5, 2.7))
+    c = w0 + t / 2
+    rooms = [Room(0.0, 0.0, c - t / 2, depth), Room(c + t / 2, 0.0, c + t / 2 + w1, depth)]
+    doors = [
+        _door(rng, 0, c, 0.0, depth / 2, 0.3),
+        _door(rng, 0, c, depth / 2, depth, 0.3),
+    ]
+    return Layout(rooms, doors, height, t, ring=[(0, 0), (1, 1)])
+
+
+def three_room_layout(rng: np.random.Generator) -> Layout:
+    """Two small rooms (3-3.8 x 3-3.6 m) in the south and one long room across the north,
+    joined in a ring by three doors: 0 <-> 1 (wall x = c), 1 <-> 2 and 2 <-> 0 (wall y = r).
+
+    Room order: 0 = (west, south), 1 = (east, south), 2 = north.
+    """
+    t = 0.1
+    w0, w1 = rng.uniform(3.0, 3.8, 2)
+    h0, h1 = rng.uniform(3.0, 3.6, 2)
+    height = float(rng.uniform(2.5, 2.7))
+    c, r = w0 + t / 2, h0 + t / 2
+    X, Y = w0 + t + w1, h0 + t + h1
+    rooms = [
+        Room(0.0, 0.0, c - t / 2, r - t / 2),
+        Room(c + t / 2, 0.0, X, r - t / 2),
+        Room(0.0, r + t / 2, X, Y),
+    ]
+    doors = [
+        _door(rng, 0, c, 0.0, r - t / 2, 0.5),
+        _door(rng, 1, r, c + t / 2, X, 0.5),
+        _door(rng, 1, r, 0.0, c - t / 2, 0.5),
+    ]
+    return Layout(rooms, doors, height, t, ring=[(0, 0), (1, 1), (2, 2)])

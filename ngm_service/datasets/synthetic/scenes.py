@@ -15,7 +15,15 @@ import numpy as np
 
 from ngm_service.datasets.synthetic import furniture
 from ngm_service.datasets.synthetic.builder import MeshBuilder
-from ngm_service.datasets.synthetic.layout import Door, Layout, Room, apartment_layout, room_layout
+from ngm_service.datasets.synthetic.layout import (
+    Door,
+    Layout,
+    Room,
+    apartment_layout,
+    room_layout,
+    three_room_layout,
+    two_room_layout,
+)
 from ngm_service.datasets.synthetic.texture import FaceStyle, Materials, random_materials, shade
 from ngm_service.datasets.synthetic.trajectory import (
     ClosedPath,
@@ -25,6 +33,7 @@ from ngm_service.datasets.synthetic.trajectory import (
 
 CLEARANCE_M = 0.7
 KINDS = ("room", "apartment")
+APARTMENT_LAYOUTS = {2: two_room_layout, 3: three_room_layout, 4: apartment_layout}
 
 
 @dataclass
@@ -32,7 +41,7 @@ class SyntheticScene:
     """A triangle mesh with procedural colour and the camera path that goes with it.
 
     Attributes:
-        name: ``"<kind>-seed<seed>"``.
+        name: ``"<kind>-seed<seed>"`` (``"apartment<rooms>-seed<seed>"`` below 4 rooms).
         vertices: ``[V, 3]`` float64.
         faces: ``[F, 3]`` int64.
         face_material: ``[F]`` material per face.
@@ -96,16 +105,28 @@ class SyntheticScene:
         return path
 
 
-def make_scene(kind: str, seed: int = 0) -> SyntheticScene:
-    """Build the ``"room"`` or ``"apartment"`` scene for ``seed``."""
+def make_scene(kind: str, seed: int = 0, rooms: int | None = None) -> SyntheticScene:
+    """Build the ``"room"`` or ``"apartment"`` scene for ``seed``.
+
+    Args:
+        kind: ``"room"`` or ``"apartment"``.
+        seed: Seed of everything in the scene.
+        rooms: Apartment only: 4 (default, a 2x2 grid), 3 or 2 (smaller rooms, see
+            ``layout.three_room_layout`` / ``layout.two_room_layout``).
+    """
     if kind not in KINDS:
         raise ValueError(f"unknown synthetic scene {kind!r}; known: {KINDS}")
+    if rooms is not None and (kind != "apartment" or rooms not in APARTMENT_LAYOUTS):
+        raise ValueError(
+            f"rooms={rooms}: only synthetic:apartment takes rooms, one of "
+            f"{sorted(APARTMENT_LAYOUTS)}"
+        )
     rng = np.random.default_rng(seed)
     if kind == "room":
         layout = room_layout(rng)
         path = room_scan_path(layout, rng)
     else:
-        layout = apartment_layout(rng)
+        layout = APARTMENT_LAYOUTS[rooms or 4](rng)
         path = apartment_loop_path(layout, rng)
     materials = random_materials(rng, 48)
     b = MeshBuilder()
@@ -118,7 +139,8 @@ def make_scene(kind: str, seed: int = 0) -> SyntheticScene:
     for room in layout.rooms:
         _furnish(b, room, layout, path, rng, mat, taken, center_table=(kind == "room"))
     v, f, fm, fa = b.arrays()
-    return SyntheticScene(f"{kind}-seed{seed}", v, f, fm, fa, materials, layout, path)
+    name = kind if rooms in (None, 4) else f"{kind}{rooms}"
+    return SyntheticScene(f"{name}-seed{seed}", v, f, fm, fa, materials, layout, path)
 
 
 def _room_shell(b: MeshBuilder, room: Room, layout: Layout, mat) -> None:

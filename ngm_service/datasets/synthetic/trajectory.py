@@ -58,13 +58,15 @@ class ClosedPath:
         d = np.diff(np.vstack([self.xy, self.xy[:1]]), axis=0)
         return float(np.linalg.norm(d, axis=1).sum())
 
-    def poses(self, n_frames: int) -> np.ndarray:
-        """``[n_frames, 4, 4]`` camera-to-world poses at equal arc-length steps."""
+    def poses(self, n_frames: int, laps: float = 1.0) -> np.ndarray:
+        """``[round(n_frames * laps), 4, 4]`` camera-to-world poses at equal arc-length steps
+        of ``length / n_frames`` (a later lap repeats the first lap's poses)."""
         closed = np.vstack([self.xy, self.xy[:1]])
         seg = np.linalg.norm(np.diff(closed, axis=0), axis=1)
         cum = np.concatenate([[0.0], np.cumsum(seg)])
         L = cum[-1]
-        s = np.arange(n_frames) * (L / n_frames)
+        s = (np.arange(round(n_frames * laps)) * (L / n_frames)) % L
+        n_frames = len(s)
         p = np.stack([np.interp(s, cum, closed[:, 0]), np.interp(s, cum, closed[:, 1])], 1)
         ds = min(self.look_ahead_m, L / 8)  # heading from a chord: smooth turns
         ahead = np.stack(
