@@ -12,7 +12,7 @@ training steps after each keyframe, as ``ngm-bench quality``), into:
     (``f1_after_steps``, taking ``after_steps_s`` of training);
 (c) Open3D TSDF at ``--tsdf-voxel``: fused with the drifted poses, ghosted after the update
     (``f1_ghosted``), then fully re-integrated with the corrected poses (``f1_reintegrated``,
-    ``reintegrate_s`` = integration + extraction);
+    ``reintegrate_s`` = integration + extraction, best of ``--tsdf-repeats``);
 (d) the single-field ablation (:mod:`.single_field`) with GT poses (``f1_gt``) and drifted poses
     (``f1_after_update``), then retrained with the corrected poses: the F1-over-training-seconds
     ``curve``, ``f1_equal_time`` (after as many training seconds as ours got for its
@@ -57,6 +57,7 @@ def add_loop_parser(sub: Any) -> None:
     p.add_argument("--recover-cap-s", type=float, default=300.0, help="ablation retraining cap")
     p.add_argument("--voxel-size", type=float, default=None, help="mesh voxel of ours/SF, m")
     p.add_argument("--tsdf-voxel", type=float, default=0.02, help="TSDF voxel, m")
+    p.add_argument("--tsdf-repeats", type=int, default=3, help="re-integrations timed (best)")
     p.add_argument("--samples", type=int, default=100_000, help="surface samples per mesh")
     p.add_argument("--timeline-points", type=int, default=3, help="evaluations before the loop")
     p.add_argument("--sf-margin", type=float, default=1.0, help="single-field sphere margin, m")
@@ -314,6 +315,8 @@ def run_single_field(ctx: dict[str, Any], sc: LoopScenario, t_equal_s: float) ->
         "train_s": train_s,
         "gt_train_s": gt_train_s,
         "fields": int(mapper.bank.alive.sum()),
+        "iterations": mapper.status().iterations,
+        "field_steps": int(mapper.bank.iterations[mapper.bank.alive_ids()].sum()),
         "fields_moved": len(res.fields_moved),
         "update_apply_ms": res.apply_s * 1e3,
         "radius_m": sphere.radius_m,
@@ -341,22 +344,27 @@ def run_tsdf(ctx: dict[str, Any], sc: LoopScenario) -> dict[str, Any]:
             m = loop.mesh().mesh
             f1[kid] = ev.f1(m.vertices, m.faces, kid)
     loop.update_poses(sc.update.poses, sc.update.removed)
-    fixed = loop.reintegrate()
+    # Best of N: on a shared machine one timing can be several times too slow, which would
+    # flatter our time-to-consistent ratio.
+    runs = [loop.reintegrate() for _ in range(max(1, ctx["tsdf_repeats"]))]
+    fixed = min(runs, key=lambda r: r.total_s)
     f1_fixed = ev.f1(fixed.mesh.vertices, fixed.mesh.faces, sc.loop_id)
-    frames_gt = [(f.rgb, f.depth_m, f.intrinsics, sc.T_W_C_gt[k]) for k, f in sc.frames.items()]
-    ref = fuse(frames_gt, cfg).mesh
-    f1_gt = ev.f1(ref.vertices, ref.faces, sc.loop_id)
-    log(f"tsdf: ghosted {f1[sc.loop_id]:.4f}, re-integrated {f1_fixed:.4f} ({fixed.total_s:.2f} s)")
-    return {
+    out = {
         "voxel_m": cfg.voxel_m,
-        "f1_gt": f1_gt,
         "f1_ghosted": f1[sc.loop_id],
         "f1_reintegrated": f1_fixed,
         "reintegrate_s": fixed.total_s,
         "reintegrate_integrate_s": fixed.integrate_s,
         "reintegrate_extract_s": fixed.extract_s,
+        "reintegrate_runs_s": [r.total_s for r in runs],
         "_marks": f1,
     }
+    if ctx["correction"] != "gt":  # with "gt" the re-integration is the GT-pose fusion
+        frames = [(f.rgb, f.depth_m, f.intrinsics, sc.T_W_C_gt[k]) for k, f in sc.frames.items()]
+        ref = fuse(frames, cfg).mesh
+        out["f1_gt"] = ev.f1(ref.vertices, ref.faces, sc.loop_id)
+    log(f"tsdf: ghosted {f1[sc.loop_id]:.4f}, re-integrated {f1_fixed:.4f} ({fixed.total_s:.2f} s)")
+    return out
 
 
 def _timeline(sc: LoopScenario, ours: dict, sf: dict, tsdf: dict) -> list[dict[str, Any]]:
@@ -459,6 +467,8 @@ def run_loop(args: argparse.Namespace) -> dict[str, Any]:
         "marks": _marks(sc, args.timeline_points),
         "steps_after": args.steps_after,
         "tsdf_voxel": args.tsdf_voxel,
+        "tsdf_repeats": args.tsdf_repeats,
+        "correction": args.correction,
         "sf_margin": args.sf_margin,
         "recover_cap_s": args.recover_cap_s,
         "deadline": deadline,
