@@ -56,27 +56,28 @@ class PermutohedralEncoding(Encoding):
         u_t = u.transpose(1, 2)  # [B, 3, N]
         sh = self._shift_per_point(shift)  # [B, L, 3, 1 or N]
         c = [(u_t[:, None, i, :] + sh[:, :, i]) * sf[None, :, i, None] for i in range(3)]
-        # Elevation onto the hyperplane, in the reference's accumulation order (bit-exact).
+        # Every quantity is a list of [B, L, N] tensors (one per lattice coordinate), never a
+        # stacked [B, L, 4, N] one: inductor then fuses the whole function into one loop that
+        # keeps the intermediates in registers (a stack materialises them in memory, 2-3x
+        # slower). Elevation onto the hyperplane in the reference's accumulation order.
         s21 = c[2] + c[1]
-        e = torch.stack([s21 + c[0], s21 - c[0], c[2] - 2 * c[1], -3 * c[2]], dim=2)  # [B,L,4,N]
-        rem0 = self._nearest_rem0(e)
-        sum_r = (rem0.sum(dim=2, keepdim=True) * 0.25).round()
-        res = e - rem0
-        rank = self._rank(res) + sum_r.to(torch.int32)
-        over = rank > 3
-        under = rank < 0
-        rank = rank - 4 * over.to(torch.int32) + 4 * under.to(torch.int32)
-        rem0 = rem0 - 4 * over.to(rem0.dtype) + 4 * under.to(rem0.dtype)
-        delta = (e - rem0) * 0.25
+        e = [s21 + c[0], s21 - c[0], c[2] - 2 * c[1], -3 * c[2]]
+        rem0 = [self._nearest_rem0(x) for x in e]
+        sum_r = ((rem0[0] + rem0[1] + rem0[2] + rem0[3]) * 0.25).round().to(torch.int32)
+        rank = self._rank([x - r for x, r in zip(e, rem0, strict=True)])
+        for i in range(4):
+            r = rank[i] + sum_r
+            over, under = (r > 3).to(torch.int32), (r < 0).to(torch.int32)
+            rank[i] = r - 4 * over + 4 * under
+            rem0[i] = rem0[i] - 4 * over.to(rem0[i].dtype) + 4 * under.to(rem0[i].dtype)
+        delta = [(x - r) * 0.25 for x, r in zip(e, rem0, strict=True)]
         # Residuals in rank order, D_j = delta_i of the coordinate with rank 3 - j, then
         # b_j = D_j - D_{j-1}. Selects instead of a scatter: inductor fuses them (2x faster).
-        D = [
-            sum(torch.where(rank[:, :, i] == 3 - j, delta[:, :, i], 0.0) for i in range(4))
-            for j in range(4)
-        ]
+        D = [sum(torch.where(rank[i] == 3 - j, delta[i], 0.0) for i in range(4)) for j in range(4)]
         w = torch.stack([1.0 + D[0] - D[3], D[1] - D[0], D[2] - D[1], D[3] - D[2]], dim=2)
         off = self._level_offsets(B, u.device, base)  # [B, L, 1 or N], folded into each vertex
-        return self._hash(rem0[:, :, :3].to(torch.int32), rank[:, :, :3], off), w
+        rem0_i = [r.to(torch.int32) for r in rem0[:3]]
+        return self._hash(rem0_i, rank[:3], off), w
 
     @staticmethod
     def _nearest_rem0(e: Tensor) -> Tensor:
@@ -87,24 +88,24 @@ class PermutohedralEncoding(Encoding):
         return torch.where(up - e < e - down, up, down)
 
     @staticmethod
-    def _rank(res: Tensor) -> Tensor:
-        """Rank of each residual (number of smaller ones; ties by position) ``[B, L, 4, N]``."""
-        r = [torch.zeros_like(res[:, :, 0], dtype=torch.int32) for _ in range(4)]
+    def _rank(res: list[Tensor]) -> list[Tensor]:
+        """Rank of each of the 4 residuals (number of smaller ones; ties by position)."""
+        r = [torch.zeros_like(res[0], dtype=torch.int32) for _ in range(4)]
         for i in range(3):
             for j in range(i + 1, 4):
-                lt = (res[:, :, i] < res[:, :, j]).to(torch.int32)
+                lt = (res[i] < res[j]).to(torch.int32)
                 r[i] = r[i] + lt
                 r[j] = r[j] + (1 - lt)
-        return torch.stack(r, dim=2)
+        return r
 
-    def _hash(self, rem0: Tensor, rank: Tensor, offset: Tensor) -> Tensor:
+    def _hash(self, rem0: list[Tensor], rank: list[Tensor], offset: Tensor) -> Tensor:
         """``[B, L, 4, N]`` int32 rows (hash + table ``offset``) of the 4 simplex vertices."""
         mask = self.table_size - 1
         verts = []
         for vtx in range(4):
             h = None
             for i in range(3):
-                key = rem0[:, :, i] + vtx - 4 * (rank[:, :, i] > 3 - vtx).to(torch.int32)
+                key = rem0[i] + vtx - 4 * (rank[i] > 3 - vtx).to(torch.int32)
                 term = (key & mask) * self._primes[i]
                 h = term if h is None else h + term
             verts.append((h & mask) + offset)
