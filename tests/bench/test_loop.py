@@ -49,8 +49,8 @@ def test_record_has_the_report_keys(loop_run):
     for key in ("bench", "scene", "profile", "device", "frames", "keyframes", "fields"):
         assert key in record, key
     assert record["bench"] == "loop" and record["scene"] == SCENE
-    ours_keys = ("f1_gt", "f1_drifted", "f1_after_update", "f1_after_steps", "steps_after")
-    for key in (*ours_keys, "ratio_after_update_vs_gt", "train_s"):
+    ours_keys = ("f1_gt", "f1_drifted", "f1_after_update", "f1_after_steps", "f1_gt_after_steps")
+    for key in (*ours_keys, "steps_after", "ratio_after_update_vs_gt", "train_s"):
         assert key in record["ours"], key
     for key in ("voxel_m", "f1_ghosted", "f1_reintegrated", "reintegrate_s"):
         assert key in record["tsdf"], key

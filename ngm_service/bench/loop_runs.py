@@ -1,0 +1,334 @@
+"""The three maps of ``ngm-bench loop`` (see :mod:`.loop`): ours, TSDF, the single-field ablation.
+
+Each runner replays the same :class:`LoopScenario` (keyframes rendered once) in lockstep and
+returns its part of the record; keys starting with ``_`` are internal (F1 at the timeline marks).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from ngm_service.bench.quality import _keyframe, _Progress
+
+RECOVER_FRACTION = 0.95
+"""The ablation has recovered once its F1 reaches this share of its GT-pose F1."""
+
+
+@dataclass
+class LoopContext:
+    """What every runner needs: data, settings, budgets, the evaluator and the log.
+
+    Attributes:
+        ds: The dataset (GT mesh and trajectory for the evaluation).
+        settings: Base ``NgmSettings`` (the profile).
+        device: Torch device of the maps.
+        ev: The shared :class:`Evaluator`.
+        log: Progress sink.
+        iters: Training steps after each keyframe.
+        marks: Keyframe ids (before the loop keyframe) evaluated for the timeline.
+        steps_after: Our extra steps after the update.
+        tsdf_voxel: TSDF voxel, metres.
+        tsdf_repeats: Timed re-integrations (the best counts).
+        correction: ``"gt"`` or ``"pgo"`` (of the simulated loop closure).
+        sf_margin: Single-field sphere margin, metres.
+        recover_cap_s: Cap of the ablation's retraining, seconds.
+        deadline: ``time.perf_counter()`` value that also ends the retraining, or None.
+    """
+
+    ds: Any
+    settings: Any
+    device: Any
+    ev: Evaluator
+    log: _Progress
+    iters: int
+    marks: set[int]
+    steps_after: int
+    tsdf_voxel: float = 0.02
+    tsdf_repeats: int = 3
+    correction: str = "gt"
+    sf_margin: float = 1.0
+    recover_cap_s: float = 300.0
+    deadline: float | None = None
+
+
+@dataclass
+class LoopScenario:
+    """The keyframes of one simulated SLAM run up to its loop closure, images loaded once.
+
+    Attributes:
+        ids: Keyframe ids (= frame indices) in insertion order; the last is the loop frame.
+        frames: id -> frame (``T_W_C`` as inserted, i.e. drifted).
+        T_W_C_gt: id -> ground-truth pose.
+        T_W_C_drifted: id -> pose sent with the insertion.
+        update: The loop-closure graph update (``seq``, ``poses``, ``removed``).
+    """
+
+    ids: list[int]
+    frames: dict[int, Any]
+    T_W_C_gt: dict[int, np.ndarray]
+    T_W_C_drifted: dict[int, np.ndarray]
+    update: Any
+
+    @property
+    def loop_id(self) -> int:
+        """The loop keyframe (the graph update arrives right after it)."""
+        return self.ids[-1]
+
+
+def load_scenario(ds: Any, n_frames: int, every: int, slam_kw: dict[str, Any]) -> LoopScenario:
+    """Simulate SLAM on the first ``n_frames`` frames with the loop closure at the last one.
+
+    Raises:
+        ValueError: The run has no loop closure (trajectory not a loop, or too few keyframes).
+    """
+    from ngm_service.datasets.events import GraphUpdateEvent, KeyframeEvent
+    from ngm_service.datasets.slam_sim import SlamSimConfig, simulate_slam
+
+    n_keyframes = -(-n_frames // every)
+    gap = max(1, min(SlamSimConfig.min_loop_gap, n_keyframes // 2))
+    loop = n_frames - 1 if n_frames < len(ds) else None
+    cfg = SlamSimConfig(keyframe_every=every, loop_frame=loop, min_loop_gap=gap, **slam_kw)
+    sc = LoopScenario([], {}, {}, {}, None)
+    for ev in simulate_slam(ds, cfg).iter_events(load_frames=True):
+        if isinstance(ev, KeyframeEvent):
+            sc.ids.append(ev.keyframe_id)
+            sc.frames[ev.keyframe_id] = ev.frame
+            sc.T_W_C_drifted[ev.keyframe_id] = np.asarray(ev.frame.T_W_C, np.float64).copy()
+            sc.T_W_C_gt[ev.keyframe_id] = np.asarray(ev.T_W_C_gt, np.float64).copy()
+        elif isinstance(ev, GraphUpdateEvent):
+            sc.update = ev
+            break
+    if sc.update is None:
+        raise ValueError(f"{ds.name}: the simulated SLAM run has no loop closure (not a loop?)")
+    return sc
+
+
+# ----------------------------------------------------------------------------- evaluation
+class Evaluator:
+    """F1 of meshes at a keyframe: GT-trajectory culling up to that frame; times its calls."""
+
+    def __init__(self, ds: Any, voxel_m: float, samples: int, seed: int) -> None:
+        self.ds, self.voxel_m, self.samples, self.seed = ds, voxel_m, samples, seed
+        self.mesh_s = self.eval_s = 0.0
+        self.last_mesh_s = self.last_eval_s = 0.0
+
+    def mapper_f1(self, mapper: Any, keyframe_id: int) -> float:
+        t0 = time.perf_counter()
+        mesh = mapper.mesh(self.voxel_m)
+        self.last_mesh_s = time.perf_counter() - t0
+        self.mesh_s += self.last_mesh_s
+        return self.f1(mesh.vertices_W, mesh.faces, keyframe_id)
+
+    def f1(self, vertices_W: np.ndarray, faces: np.ndarray, keyframe_id: int) -> float:
+        import trimesh
+
+        from ngm_service.eval import evaluate_mesh
+
+        if len(faces) == 0:
+            return 0.0
+        t0 = time.perf_counter()
+        metrics = evaluate_mesh(
+            trimesh.Trimesh(np.asarray(vertices_W), np.asarray(faces), process=False),
+            self.ds.gt_mesh_path,
+            trajectory_W_C=np.asarray(self.ds.poses_W_C, np.float64)[: keyframe_id + 1],
+            intrinsics=self.ds.intrinsics,
+            samples=self.samples,
+            seed=self.seed,
+        )
+        self.last_eval_s = time.perf_counter() - t0
+        self.eval_s += self.last_eval_s
+        return float(metrics["f1_5cm"])
+
+    def cost(self) -> str:
+        """Seconds of the last mesh and evaluation, for progress lines."""
+        return f"(mesh {self.last_mesh_s:.1f} s, eval {self.last_eval_s:.1f} s)"
+
+
+def _train(mapper: Any, steps: int) -> float:
+    """Run ``steps`` training steps; returns their wall time in seconds."""
+    t0 = time.perf_counter()
+    for _ in range(steps):
+        mapper.train_step()
+    return time.perf_counter() - t0
+
+
+def _map(
+    mapper: Any,
+    sc: LoopScenario,
+    poses: dict[int, np.ndarray],
+    iters: int,
+    marks: set[int],
+    ev: Evaluator,
+    log: _Progress,
+    name: str,
+    on_keyframe: Any = None,
+) -> tuple[float, dict[int, float]]:
+    """Lockstep ingest of every keyframe with ``poses``; F1 at ``marks``. -> (train s, F1s)."""
+    train_s, f1 = 0.0, {}
+    for n, kid in enumerate(sc.ids):
+        if n == 0 and on_keyframe is not None:
+            on_keyframe("first", mapper, kid, poses[kid])
+        mapper.add_keyframe(_keyframe(sc.frames[kid], kid, poses[kid]))
+        if on_keyframe is not None:
+            on_keyframe("added", mapper, kid, poses[kid])
+        train_s += _train(mapper, iters)
+        if kid in marks:
+            f1[kid] = ev.mapper_f1(mapper, kid)
+            log(f"{name}: keyframe {kid} ({n + 1}/{len(sc.ids)}) F1 {f1[kid]:.4f} {ev.cost()}")
+        elif n % 5 == 0:
+            log(f"{name}: keyframe {kid} ({n + 1}/{len(sc.ids)}) fields={mapper.status().fields}")
+    return train_s, f1
+
+
+def _apply_update(mapper: Any, sc: LoopScenario) -> Any:
+    from ngm_service.core.types import GraphUpdate
+
+    upd = sc.update
+    return mapper.apply_graph_update(GraphUpdate(upd.seq, upd.poses, tuple(upd.removed)))
+
+
+# ------------------------------------------------------------------------------- methods
+def run_ours(ctx: LoopContext, sc: LoopScenario) -> dict[str, Any]:
+    """(a) + (b): our map with GT poses, then with drifted poses through the graph update."""
+    from ngm_service.engine.mapper import Mapper
+
+    ev, log, iters, marks = ctx.ev, ctx.log, ctx.iters, ctx.marks
+    gt_map = Mapper.from_settings(ctx.settings, ctx.device)
+    gt_train_s, _ = _map(gt_map, sc, sc.T_W_C_gt, iters, set(), ev, log, "ours/gt")
+    f1_gt = ev.mapper_f1(gt_map, sc.loop_id)
+    gt_fields = gt_map.status().fields
+    log(f"ours/gt: F1 {f1_gt:.4f} ({gt_fields} fields, {gt_train_s:.0f} s training) {ev.cost()}")
+    _train(gt_map, ctx.steps_after)  # the reference for f1_after_steps: equal steps
+    f1_gt_steps = ev.mapper_f1(gt_map, sc.loop_id)
+    del gt_map
+    mapper = Mapper.from_settings(ctx.settings, ctx.device)
+    marks_all = marks | {sc.loop_id}
+    train_s, f1 = _map(mapper, sc, sc.T_W_C_drifted, iters, marks_all, ev, log, "ours/drift")
+    res = _apply_update(mapper, sc)
+    log(f"ours: graph update moved {len(res.fields_moved)} fields in {res.apply_s * 1e3:.2f} ms")
+    f1_after = ev.mapper_f1(mapper, sc.loop_id)
+    after_s = _train(mapper, ctx.steps_after)
+    f1_steps = ev.mapper_f1(mapper, sc.loop_id)
+    log(f"ours: after update F1 {f1_after:.4f}, after {ctx.steps_after} steps {f1_steps:.4f}")
+    return {
+        "f1_gt": f1_gt,
+        "f1_drifted": f1[sc.loop_id],
+        "f1_after_update": f1_after,
+        "f1_after_steps": f1_steps,
+        "f1_gt_after_steps": f1_gt_steps,
+        "steps_after": ctx.steps_after,
+        "after_steps_s": after_s,
+        "ratio_after_update_vs_gt": f1_after / f1_gt if f1_gt > 0 else None,
+        "train_s": train_s,
+        "gt_train_s": gt_train_s,
+        "fields": mapper.status().fields,
+        "gt_fields": gt_fields,
+        "fields_moved": len(res.fields_moved),
+        "update_apply_ms": res.apply_s * 1e3,
+        "iterations": mapper.status().iterations,
+        "_marks": f1,
+    }
+
+
+def run_single_field(ctx: LoopContext, sc: LoopScenario, t_equal_s: float) -> dict[str, Any]:
+    """(d): the single-field ablation with GT poses, then drifted, updated and retrained."""
+    from ngm_service.bench import single_field as sf
+
+    ev, log, iters, marks = ctx.ev, ctx.log, ctx.iters, ctx.marks
+    sphere = sf.dataset_sphere(ctx.ds, ctx.sf_margin)
+    settings = sf.single_field_settings(ctx.settings, sphere)
+
+    def hook(stage: str, mapper: Any, kid: int, T_W_C: np.ndarray) -> None:
+        if stage == "first":
+            sf.seed_single_field(mapper, kid, T_W_C, sphere)
+        else:
+            sf.check_single_field(mapper, kid)
+
+    gt_map = sf.single_field_mapper(settings, ctx.device)
+    gt_train_s, _ = _map(gt_map, sc, sc.T_W_C_gt, iters, set(), ev, log, "sf/gt", hook)
+    f1_gt = ev.mapper_f1(gt_map, sc.loop_id)
+    log(f"sf/gt: F1 {f1_gt:.4f} (radius {sphere.radius_m:.2f} m, {gt_train_s:.0f} s training)")
+    del gt_map
+    mapper = sf.single_field_mapper(settings, ctx.device)
+    marks_all = marks | {sc.loop_id}
+    train_s, f1 = _map(mapper, sc, sc.T_W_C_drifted, iters, marks_all, ev, log, "sf/drift", hook)
+    res = _apply_update(mapper, sc)
+    f1_after = ev.mapper_f1(mapper, sc.loop_id)
+    moved = len(res.fields_moved)
+    log(f"sf: update moved {moved} field(s); F1 {f1[sc.loop_id]:.4f} -> {f1_after:.4f}")
+    cap_s = ctx.recover_cap_s
+    if ctx.deadline is not None:
+        cap_s = max(0.0, min(cap_s, ctx.deadline - time.perf_counter()))
+    rec = sf.recovery_curve(
+        lambda: _train(mapper, 1),
+        lambda: ev.mapper_f1(mapper, sc.loop_id),
+        f1_after,
+        target=RECOVER_FRACTION * f1_gt,
+        first_s=t_equal_s,
+        cap_s=cap_s,
+        log=log,
+    )
+    return {
+        "f1_gt": f1_gt,
+        "f1_drifted": f1[sc.loop_id],
+        "f1_after_update": f1_after,
+        **rec,
+        "recover_target": RECOVER_FRACTION * f1_gt,
+        "recover_cap_s": cap_s,
+        "train_s": train_s,
+        "gt_train_s": gt_train_s,
+        "fields": int(mapper.bank.alive.sum()),
+        "iterations": mapper.status().iterations,
+        "field_steps": int(mapper.bank.iterations[mapper.bank.alive_ids()].sum()),
+        "fields_moved": len(res.fields_moved),
+        "update_apply_ms": res.apply_s * 1e3,
+        "radius_m": sphere.radius_m,
+        "center_W": list(sphere.center_W),
+        "encoding": settings.map.encoding.model_dump(
+            include={"kind", "levels", "log2_table_size", "hash_min_resolution"}
+            | {"hash_max_resolution"}
+        ),
+        "rays_per_step": settings.training.rays_per_field,
+        "_marks": f1,
+    }
+
+
+def run_tsdf(ctx: LoopContext, sc: LoopScenario) -> dict[str, Any]:
+    """(c): TSDF fused with drifted poses, ghosted after the update, then re-integrated."""
+    from ngm_service.bench.baselines.tsdf import LoopClosureTsdf, TsdfConfig, fuse
+
+    ev, log = ctx.ev, ctx.log
+    cfg = TsdfConfig(voxel_m=ctx.tsdf_voxel)
+    loop = LoopClosureTsdf(cfg)
+    f1: dict[int, float] = {}
+    for kid in sc.ids:
+        loop.add_keyframe(kid, sc.frames[kid])
+        if kid in ctx.marks | {sc.loop_id}:
+            m = loop.mesh().mesh
+            f1[kid] = ev.f1(m.vertices, m.faces, kid)
+    loop.update_poses(sc.update.poses, sc.update.removed)
+    # Best of N: on a shared machine one timing can be several times too slow, which would
+    # flatter our time-to-consistent ratio.
+    runs = [loop.reintegrate() for _ in range(max(1, ctx.tsdf_repeats))]
+    fixed = min(runs, key=lambda r: r.total_s)
+    f1_fixed = ev.f1(fixed.mesh.vertices, fixed.mesh.faces, sc.loop_id)
+    out = {
+        "voxel_m": cfg.voxel_m,
+        "f1_ghosted": f1[sc.loop_id],
+        "f1_reintegrated": f1_fixed,
+        "reintegrate_s": fixed.total_s,
+        "reintegrate_integrate_s": fixed.integrate_s,
+        "reintegrate_extract_s": fixed.extract_s,
+        "reintegrate_runs_s": [r.total_s for r in runs],
+        "_marks": f1,
+    }
+    if ctx.correction != "gt":  # with "gt" the re-integration is the GT-pose fusion
+        frames = [(f.rgb, f.depth_m, f.intrinsics, sc.T_W_C_gt[k]) for k, f in sc.frames.items()]
+        ref = fuse(frames, cfg).mesh
+        out["f1_gt"] = ev.f1(ref.vertices, ref.faces, sc.loop_id)
+    log(f"tsdf: ghosted {f1[sc.loop_id]:.4f}, re-integrated {f1_fixed:.4f} ({fixed.total_s:.2f} s)")
+    return out
