@@ -50,6 +50,19 @@ def gather_sum(table: Tensor, idx: Tensor, w: Tensor, channels: int, stride: int
     return torch.stack([(table[i + c * stride] * w).sum(2) for c in range(channels)], dim=2)
 
 
+def gather_threaded(
+    table: Tensor, idx: Tensor, w: Tensor, channels: int, stride: int, threaded: bool
+) -> Tensor:
+    """Eager :func:`gather_sum`: one 1-D ``index_select`` per channel, channels in threads."""
+    idx_flat = idx.reshape(-1)
+
+    def gather(c: int) -> Tensor:
+        g = table[c * stride :].index_select(0, idx_flat).view(idx.shape)
+        return (g * w).sum(dim=2)
+
+    return torch.stack(_per_channel(gather, channels, threaded), dim=2)
+
+
 class CompiledOrEager:
     """``torch.compile(fn)`` with a permanent, logged fallback to ``fn`` on any failure.
 
@@ -66,6 +79,8 @@ class CompiledOrEager:
         background: Compile off the calling thread.
         dynamic_first_dim: The first argument's leading size is symbolic (one kernel for every
             size, e.g. the whole bank's table, which grows by doubling).
+        eager: What runs instead of the compiled kernel (default ``fn``; an equivalent that
+            is faster without compile).
     """
 
     def __init__(
@@ -75,8 +90,10 @@ class CompiledOrEager:
         max_shapes: int = 4,
         background: bool = True,
         dynamic_first_dim: bool = False,
+        eager=None,
     ):
         self.fn = fn
+        self.eager = eager or fn
         self.active = enabled
         self.dynamic_first_dim = dynamic_first_dim
         self.max_shapes = max_shapes
@@ -118,13 +135,13 @@ class CompiledOrEager:
     def __call__(self, *args, allow_new: bool = True):
         """Run compiled where ready; ``allow_new=False`` never starts a new compile."""
         if not self.active:
-            return self.fn(*args)
+            return self.eager(*args)
         key = tuple((tuple(a.shape), a.stride(), a.dtype, a.device) for a in args)
         if self.dynamic_first_dim:
             key = ((None, *key[0][0][1:]), *key[0][1:]), *key[1:]
         if key not in self._ready:
             if not allow_new or len(self._ready) >= self.max_shapes:
-                return self.fn(*args)
+                return self.eager(*args)
             self._ready[key] = False
             if self.background:
                 copies = tuple(a.detach().clone() for a in args)
@@ -139,13 +156,13 @@ class CompiledOrEager:
             else:
                 self._compile(key, args)
         if not self._ready[key] or not self.active:
-            return self.fn(*args)
+            return self.eager(*args)
         try:
             with torch.no_grad():
                 return self._compiled(*self._mark(args))
         except Exception as exc:  # e.g. a recompile that fails later
             self._fail(exc)
-            return self.fn(*args)
+            return self.eager(*args)
 
 
 class GatherSoA(torch.autograd.Function):
@@ -166,13 +183,7 @@ class GatherSoA(torch.autograd.Function):
         ctx.threaded, ctx.channels, ctx.stride = threaded, channels, stride
         if fused is not None:
             return fused(table, idx, w)
-        idx_flat = idx.reshape(-1)
-
-        def gather(c: int) -> Tensor:
-            g = table[c * stride :].index_select(0, idx_flat).view(idx.shape)
-            return (g * w).sum(dim=2)
-
-        return torch.stack(_per_channel(gather, channels, threaded), dim=2)
+        return gather_threaded(table, idx, w, channels, stride, threaded)
 
     @staticmethod
     def backward(ctx, grad_out: Tensor):
@@ -217,12 +228,36 @@ class Encoding(ABC):
         self.out_dim = self.levels * self.features
         enabled = cfg.compile != "off"
         bg = cfg.compile_background
-        self._index_fn = CompiledOrEager(self.index_maths, enabled, background=bg)
         self._stride = self.levels * self.table_size  # between the channels of one field
-        gather = functools.partial(gather_sum, channels=self.features, stride=self._stride)
-        self._gather_fn = CompiledOrEager(gather, enabled, background=bg, dynamic_first_dim=True)
         self.field_stride = self.features * self._stride
         """Entries of one field's ``[C, L, T]`` tables in a flat batch of tables."""
+        # Index maths and gather compiled as one function: the gather reads the vertex rows
+        # and weights from registers instead of memory. Training keeps them for the backward
+        # scatter; inference never writes them. The table's length is symbolic (the whole
+        # bank's tables, which grow by doubling, or a training batch's rows).
+        kw = {"background": bg, "dynamic_first_dim": True}
+        self._train_fn = CompiledOrEager(
+            functools.partial(self._encode, gather_sum, True),
+            enabled,
+            eager=functools.partial(self._encode, self._gather_eager, True),
+            **kw,
+        )
+        self._infer_fn = CompiledOrEager(
+            functools.partial(self._encode, gather_sum, False),
+            enabled,
+            eager=functools.partial(self._encode, self._gather_eager, False),
+            **kw,
+        )
+
+    def _encode(self, gather, keep: bool, table: Tensor, u: Tensor, shift: Tensor, *base: Tensor):
+        """Index maths then gather: ``(idx, w, feats)`` with ``keep``, else ``feats``."""
+        idx, w = self.index_maths(u, shift, base[0] if base else None)
+        feats = gather(table, idx, w, self.features, self._stride)
+        return (idx, w, feats) if keep else feats
+
+    def _gather_eager(self, table: Tensor, idx: Tensor, w: Tensor, channels: int, stride: int):
+        threaded = table.device.type == "cpu" and self.cfg.channel_threads
+        return gather_threaded(table, idx, w, channels, stride, threaded)
 
     @abstractmethod
     def shift_init(self, n: int, generator: torch.Generator) -> Tensor:
@@ -259,25 +294,13 @@ class Encoding(ABC):
 
     def wait_compiled(self, timeout_s: float | None = None) -> None:
         """Block until background compiles have finished (benchmarks, warm-up)."""
-        self._index_fn.wait(timeout_s)
-        self._gather_fn.wait(timeout_s)
+        self._train_fn.wait(timeout_s)
+        self._infer_fn.wait(timeout_s)
 
     @property
     def compile_active(self) -> bool:
-        """True while the compiled index maths is in use (false after a fallback)."""
-        return self._index_fn.active
-
-    def indices(
-        self, u: Tensor, shift: Tensor, base: Tensor | None = None, allow_new: bool = True
-    ) -> tuple[Tensor, Tensor]:
-        """:meth:`index_maths`, through ``torch.compile`` when enabled and nothing needs grad.
-
-        ``allow_new=False`` uses the compiled kernel only for already compiled shapes.
-        """
-        args = (u, shift) if base is None else (u, shift, base)
-        if u.requires_grad or shift.requires_grad:
-            return self.index_maths(*args)
-        return self._index_fn(*args, allow_new=allow_new)
+        """True while the compiled encoding is in use (false after a fallback)."""
+        return self._train_fn.active and self._infer_fn.active
 
     def encode(
         self,
@@ -301,14 +324,31 @@ class Encoding(ABC):
             ``[B, L * C, N]`` features (level-major).
         """
         B, N, _ = u.shape
-        idx, w = self.indices(u, shift, base, allow_new)
         flat = table.reshape(-1)  # a view when the rows were gathered (contiguous)
         threaded = flat.device.type == "cpu" and self.cfg.channel_threads
-        fused = None
-        if self._gather_fn.active and not w.requires_grad:
-            fused = functools.partial(self._gather_fn, allow_new=allow_new)
-        out = GatherSoA.apply(flat, idx, w, threaded, fused, self.features, self._stride)
+        args = (flat, u, shift) if base is None else (flat, u, shift, base)
+        C, stride = self.features, self._stride
+        if u.requires_grad or shift.requires_grad or not self.compile_active:
+            # gradients in positions (SDF gradient queries), or eager mode: eager index maths
+            # and the threaded 1-D gathers
+            idx, w = self.index_maths(u, shift, base)
+            out = GatherSoA.apply(flat, idx, w, threaded, None, C, stride)
+        elif flat.requires_grad:  # training: the backward scatters with the kept rows
+            idx, w, feats = self._train_fn(flat.detach(), *args[1:], allow_new=allow_new)
+            out = GatherSoA.apply(flat, idx, w, threaded, _Given(feats), C, stride)
+        else:
+            out = self._infer_fn(*args, allow_new=allow_new)
         return out.reshape(B, self.out_dim, N)
+
+
+class _Given:
+    """A precomputed forward for :class:`GatherSoA` (the compiled fused encoding's output)."""
+
+    def __init__(self, out: Tensor) -> None:
+        self.out = out
+
+    def __call__(self, *_: Tensor) -> Tensor:
+        return self.out
 
 
 def make_encoding(cfg: EncodingConfig) -> Encoding:
