@@ -175,7 +175,8 @@ def measure_step_throughput(
     t0 = time.perf_counter()
     for _ in range(warmup):
         trainer.step(store)
-    bank.encoding.wait_compiled()  # background compiles of the batch shape
+    trainer.wait_compiled()  # background compiles of the batch shape
+    trainer.step(store)
     trainer.step(store)
     sync()
     warmup_s = time.perf_counter() - t0

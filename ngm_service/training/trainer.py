@@ -15,7 +15,8 @@ from ngm_service.core.types import Intrinsics, StepReport
 from ngm_service.map.config import MapConfig
 from ngm_service.map.field_bank import FieldBank
 from ngm_service.training.config import TrainingConfig
-from ngm_service.training.losses import tsdf_losses
+from ngm_service.training.loss_compile import CompiledLossVector
+from ngm_service.training.losses import LOSS_ORDER, batch_tensors, loss_constants, tsdf_losses
 from ngm_service.training.optim import MaskedAdam, leaf_params
 from ngm_service.training.sampling import (
     RayBatch,
@@ -25,7 +26,7 @@ from ngm_service.training.sampling import (
     visible_fields,
 )
 
-LOSS_NAMES = ("color", "depth", "freespace", "tsdf", "total")
+LOSS_NAMES = LOSS_ORDER
 WriteGuard = Callable[[], AbstractContextManager]
 """Makes the context held while a step writes the bank (``engine.map_lock.MapLock.write``)."""
 
@@ -57,6 +58,12 @@ class Trainer:
         )
         self.steps = 0
         self.last_batch: RayBatch | None = None
+        enc = bank.cfg.encoding
+        self._losses = CompiledLossVector(
+            loss_constants(cfg, bank.truncation_m, map_cfg.geometry_factor),
+            enabled=enc.compile != "off",
+            background=enc.compile_background,
+        )
 
     @property
     def points_per_step(self) -> int:
@@ -126,22 +133,25 @@ class Trainer:
         B, R, S = batch.l_s.shape
         leaves = leaf_params(self.bank, batch.field_ids)
         out = self.bank.forward(batch.field_ids, batch.p_W, leaves).reshape(B, R, S, 4)
-        losses = tsdf_losses(
-            out, batch, self.cfg, self.bank.truncation_m, self.map_cfg.geometry_factor
-        )
-        losses["total"].backward()
+        losses = self._losses(out, batch_tensors(batch))  # [5] in LOSS_NAMES order
+        losses[-1].backward()
         rows = torch.nonzero(batch.field_valid, as_tuple=True)[0]
         with (guard or nullcontext)():
             self.optimizer.step(self.bank, batch.field_ids, leaves, rows)
         self.steps += 1
         self.last_batch = batch
-        values = torch.stack([losses[k].detach() for k in LOSS_NAMES]).tolist()
+        values = losses.detach().tolist()
         touched = tuple(int(i) for i in batch.field_ids[rows].tolist())
         return StepReport(
             touched_field_ids=touched,
             losses=dict(zip(LOSS_NAMES, values, strict=True)),
             points=B * R * S,
         )
+
+    def wait_compiled(self, timeout_s: float | None = None) -> None:
+        """Block until background compiles (encoding, losses) have finished (benchmarks)."""
+        self.bank.encoding.wait_compiled(timeout_s)
+        self._losses.wait(timeout_s)
 
     @torch.no_grad()
     def evaluate(self, batch: RayBatch) -> dict[str, float]:
