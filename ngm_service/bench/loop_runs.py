@@ -117,6 +117,7 @@ class Evaluator:
         self.last_mesh_s = self.last_eval_s = 0.0
 
     def mapper_f1(self, mapper: Any, keyframe_id: int) -> float:
+        """F1 (5 cm) of the mapper's mesh at the evaluator's voxel size."""
         t0 = time.perf_counter()
         mesh = mapper.mesh(self.voxel_m)
         self.last_mesh_s = time.perf_counter() - t0
@@ -124,6 +125,7 @@ class Evaluator:
         return self.f1(mesh.vertices_W, mesh.faces, keyframe_id)
 
     def f1(self, vertices_W: np.ndarray, faces: np.ndarray, keyframe_id: int) -> float:
+        """F1 (5 cm) of a world-frame mesh; culled by the GT frames up to ``keyframe_id``."""
         import trimesh
 
         from ngm_service.eval import evaluate_mesh
