@@ -62,7 +62,7 @@ class DemoPlan:
 FULL = DemoPlan(
     "synthetic:apartment?rooms=2&frames=120&width=320&height=240",
     keyframe_every=6,
-    iterations_per_keyframe=12,
+    iterations_per_keyframe=16,
     voxel_size_m=0.05,
     render_size=(160, 120),
     eval_samples=100_000,
@@ -111,9 +111,12 @@ def _plan(args: argparse.Namespace) -> DemoPlan:
     if args.frames:
         base, _, query = plan.spec.partition("?")
         opts = dict(kv.split("=") for kv in query.split("&"))
-        opts["frames"] = str(args.frames)
+        old_frames, opts["frames"] = int(opts["frames"]), str(args.frames)
         spec = base + "?" + "&".join(f"{k}={v}" for k, v in opts.items())
-        plan = dataclasses.replace(plan, spec=spec)
+        loop = plan.loop_frame  # the same place on the loop
+        if loop is not None:
+            loop = min(args.frames - 1, round(loop * args.frames / old_frames))
+        plan = dataclasses.replace(plan, spec=spec, loop_frame=loop)
     return plan
 
 
