@@ -14,7 +14,8 @@ training steps after each keyframe, as ``ngm-bench quality``), into:
 (c) Open3D TSDF at ``--tsdf-voxel``: fused with the drifted poses, ghosted after the update
     (``f1_ghosted``), then fully re-integrated with the corrected poses (``f1_reintegrated``,
     ``reintegrate_s`` = integration + extraction, best of ``--tsdf-repeats``);
-(d) the single-field ablation (:mod:`.single_field`) with GT poses (``f1_gt``) and drifted poses
+(d) the single-field ablation (:mod:`.single_field`; per keyframe as many training seconds as
+    ours spent, or ``--sf-budget steps``) with GT poses (``f1_gt``) and drifted poses
     (``f1_after_update``), then retrained with the corrected poses: the F1-over-training-seconds
     ``curve``, ``f1_equal_time`` (after as many training seconds as ours got for its
     ``--steps-after``) and ``recover_s`` (first curve point at >= 0.95 x its GT-pose F1, None when
@@ -59,6 +60,13 @@ def add_loop_parser(sub: Any) -> None:
     p.add_argument("--samples", type=int, default=100_000, help="surface samples per mesh")
     p.add_argument("--timeline-points", type=int, default=3, help="evaluations before the loop")
     p.add_argument("--sf-margin", type=float, default=1.0, help="single-field sphere margin, m")
+    p.add_argument(
+        "--sf-budget",
+        choices=("time", "steps"),
+        default="time",
+        help="single field trains ours' seconds (time) or steps per keyframe",
+    )
+    p.add_argument("--sf-encoding", choices=("hashgrid", "permutohedral"), default="hashgrid")
     p.add_argument("--correction", choices=("gt", "pgo"), default="gt", help="loop correction")
     p.add_argument("--drift-trans", type=float, default=None, help="drift, m per m travelled")
     p.add_argument("--drift-yaw", type=float, default=None, help="drift, deg per m travelled")
@@ -200,10 +208,12 @@ def run_loop(args: argparse.Namespace) -> dict[str, Any]:
         sf_margin=args.sf_margin,
         recover_cap_s=args.recover_cap_s,
         deadline=deadline,
+        sf_budget=args.sf_budget,
+        sf_encoding=args.sf_encoding,
     )
     tsdf = lr.run_tsdf(ctx, sc)
     ours = lr.run_ours(ctx, sc)
-    sf = lr.run_single_field(ctx, sc, ours["after_steps_s"])
+    sf = lr.run_single_field(ctx, sc, ours)
     apply_ms = ours["update_apply_ms"]
     record: dict[str, Any] = {
         "bench": "loop",

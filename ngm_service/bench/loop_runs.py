@@ -37,6 +37,9 @@ class LoopContext:
         sf_margin: Single-field sphere margin, metres.
         recover_cap_s: Cap of the ablation's retraining, seconds.
         deadline: ``time.perf_counter()`` value that also ends the retraining, or None.
+        sf_budget: ``"time"`` (the ablation trains as many seconds per keyframe as ours) or
+            ``"steps"`` (as many steps).
+        sf_encoding: Encoding of the single field (``hashgrid`` or ``permutohedral``).
     """
 
     ds: Any
@@ -53,6 +56,8 @@ class LoopContext:
     sf_margin: float = 1.0
     recover_cap_s: float = 300.0
     deadline: float | None = None
+    sf_budget: str = "time"
+    sf_encoding: str = "hashgrid"
 
 
 @dataclass
@@ -158,32 +163,56 @@ def _train(mapper: Any, steps: int) -> float:
     return time.perf_counter() - t0
 
 
+@dataclass
+class _MapRun:
+    """What a lockstep replay spent and measured."""
+
+    train_s: float
+    f1: dict[int, float]
+    keyframe_s: dict[int, float]
+
+
+def _spend(mapper: Any, budget: int | float) -> float:
+    """``int``: that many steps; ``float``: steps until that many seconds (at least one)."""
+    if isinstance(budget, int):
+        return _train(mapper, budget)
+    spent = _train(mapper, 1)
+    while spent < budget:
+        spent += _train(mapper, 1)
+    return spent
+
+
 def _map(
     mapper: Any,
     sc: LoopScenario,
     poses: dict[int, np.ndarray],
-    iters: int,
+    budget: int | dict[int, float],
     marks: set[int],
     ev: Evaluator,
     log: _Progress,
     name: str,
     on_keyframe: Any = None,
-) -> tuple[float, dict[int, float]]:
-    """Lockstep ingest of every keyframe with ``poses``; F1 at ``marks``. -> (train s, F1s)."""
-    train_s, f1 = 0.0, {}
+) -> _MapRun:
+    """Lockstep ingest of every keyframe with ``poses``; F1 at ``marks``.
+
+    ``budget``: training steps after each keyframe, or seconds per keyframe id (time-matched).
+    """
+    run = _MapRun(0.0, {}, {})
     for n, kid in enumerate(sc.ids):
         if n == 0 and on_keyframe is not None:
             on_keyframe("first", mapper, kid, poses[kid])
         mapper.add_keyframe(_keyframe(sc.frames[kid], kid, poses[kid]))
         if on_keyframe is not None:
             on_keyframe("added", mapper, kid, poses[kid])
-        train_s += _train(mapper, iters)
+        spent = _spend(mapper, budget if isinstance(budget, int) else float(budget[kid]))
+        run.keyframe_s[kid] = spent
+        run.train_s += spent
         if kid in marks:
-            f1[kid] = ev.mapper_f1(mapper, kid)
-            log(f"{name}: keyframe {kid} ({n + 1}/{len(sc.ids)}) F1 {f1[kid]:.4f} {ev.cost()}")
+            run.f1[kid] = ev.mapper_f1(mapper, kid)
+            log(f"{name}: keyframe {kid} ({n + 1}/{len(sc.ids)}) F1 {run.f1[kid]:.4f} {ev.cost()}")
         elif n % 5 == 0:
             log(f"{name}: keyframe {kid} ({n + 1}/{len(sc.ids)}) fields={mapper.status().fields}")
-    return train_s, f1
+    return run
 
 
 def _apply_update(mapper: Any, sc: LoopScenario) -> Any:
@@ -200,7 +229,8 @@ def run_ours(ctx: LoopContext, sc: LoopScenario) -> dict[str, Any]:
 
     ev, log, iters, marks = ctx.ev, ctx.log, ctx.iters, ctx.marks
     gt_map = Mapper.from_settings(ctx.settings, ctx.device)
-    gt_train_s, _ = _map(gt_map, sc, sc.T_W_C_gt, iters, set(), ev, log, "ours/gt")
+    gt_run = _map(gt_map, sc, sc.T_W_C_gt, iters, set(), ev, log, "ours/gt")
+    gt_train_s = gt_run.train_s
     f1_gt = ev.mapper_f1(gt_map, sc.loop_id)
     gt_fields = gt_map.status().fields
     log(f"ours/gt: F1 {f1_gt:.4f} ({gt_fields} fields, {gt_train_s:.0f} s training) {ev.cost()}")
@@ -209,7 +239,8 @@ def run_ours(ctx: LoopContext, sc: LoopScenario) -> dict[str, Any]:
     del gt_map
     mapper = Mapper.from_settings(ctx.settings, ctx.device)
     marks_all = marks | {sc.loop_id}
-    train_s, f1 = _map(mapper, sc, sc.T_W_C_drifted, iters, marks_all, ev, log, "ours/drift")
+    run = _map(mapper, sc, sc.T_W_C_drifted, iters, marks_all, ev, log, "ours/drift")
+    train_s, f1 = run.train_s, run.f1
     res = _apply_update(mapper, sc)
     log(f"ours: graph update moved {len(res.fields_moved)} fields in {res.apply_s * 1e3:.2f} ms")
     f1_after = ev.mapper_f1(mapper, sc.loop_id)
@@ -233,16 +264,25 @@ def run_ours(ctx: LoopContext, sc: LoopScenario) -> dict[str, Any]:
         "update_apply_ms": res.apply_s * 1e3,
         "iterations": mapper.status().iterations,
         "_marks": f1,
+        "_keyframe_s_gt": gt_run.keyframe_s,
+        "_keyframe_s_drift": run.keyframe_s,
     }
 
 
-def run_single_field(ctx: LoopContext, sc: LoopScenario, t_equal_s: float) -> dict[str, Any]:
-    """(d): the single-field ablation with GT poses, then drifted, updated and retrained."""
+def run_single_field(ctx: LoopContext, sc: LoopScenario, ours: dict[str, Any]) -> dict[str, Any]:
+    """(d): the single-field ablation with GT poses, then drifted, updated and retrained.
+
+    With ``ctx.sf_budget == "time"`` each keyframe gets the training seconds our map spent on
+    it (GT run for GT run, drifted for drifted); with ``"steps"`` the same steps.
+    """
     from ngm_service.bench import single_field as sf
 
-    ev, log, iters, marks = ctx.ev, ctx.log, ctx.iters, ctx.marks
+    ev, log, marks = ctx.ev, ctx.log, ctx.marks
+    timed = ctx.sf_budget == "time"
+    budget_gt = ours["_keyframe_s_gt"] if timed else ctx.iters
+    budget_drift = ours["_keyframe_s_drift"] if timed else ctx.iters
     sphere = sf.dataset_sphere(ctx.ds, ctx.sf_margin)
-    settings = sf.single_field_settings(ctx.settings, sphere)
+    settings = sf.single_field_settings(ctx.settings, sphere, ctx.sf_encoding)
 
     def hook(stage: str, mapper: Any, kid: int, T_W_C: np.ndarray) -> None:
         if stage == "first":
@@ -251,13 +291,16 @@ def run_single_field(ctx: LoopContext, sc: LoopScenario, t_equal_s: float) -> di
             sf.check_single_field(mapper, kid)
 
     gt_map = sf.single_field_mapper(settings, ctx.device)
-    gt_train_s, _ = _map(gt_map, sc, sc.T_W_C_gt, iters, set(), ev, log, "sf/gt", hook)
+    gt_train_s = _map(gt_map, sc, sc.T_W_C_gt, budget_gt, set(), ev, log, "sf/gt", hook).train_s
+    gt_steps = gt_map.status().iterations
     f1_gt = ev.mapper_f1(gt_map, sc.loop_id)
     log(f"sf/gt: F1 {f1_gt:.4f} (radius {sphere.radius_m:.2f} m, {gt_train_s:.0f} s training)")
     del gt_map
     mapper = sf.single_field_mapper(settings, ctx.device)
     marks_all = marks | {sc.loop_id}
-    train_s, f1 = _map(mapper, sc, sc.T_W_C_drifted, iters, marks_all, ev, log, "sf/drift", hook)
+    run = _map(mapper, sc, sc.T_W_C_drifted, budget_drift, marks_all, ev, log, "sf/drift", hook)
+    train_s, f1 = run.train_s, run.f1
+    steps_drift = mapper.status().iterations
     res = _apply_update(mapper, sc)
     f1_after = ev.mapper_f1(mapper, sc.loop_id)
     moved = len(res.fields_moved)
@@ -270,7 +313,7 @@ def run_single_field(ctx: LoopContext, sc: LoopScenario, t_equal_s: float) -> di
         lambda: ev.mapper_f1(mapper, sc.loop_id),
         f1_after,
         target=RECOVER_FRACTION * f1_gt,
-        first_s=t_equal_s,
+        first_s=ours["after_steps_s"],
         cap_s=cap_s,
         log=log,
     )
@@ -281,8 +324,11 @@ def run_single_field(ctx: LoopContext, sc: LoopScenario, t_equal_s: float) -> di
         **rec,
         "recover_target": RECOVER_FRACTION * f1_gt,
         "recover_cap_s": cap_s,
+        "budget": ctx.sf_budget,
         "train_s": train_s,
         "gt_train_s": gt_train_s,
+        "steps_before_update": steps_drift,
+        "gt_steps": gt_steps,
         "fields": int(mapper.bank.alive.sum()),
         "iterations": mapper.status().iterations,
         "field_steps": int(mapper.bank.iterations[mapper.bank.alive_ids()].sum()),
@@ -292,7 +338,7 @@ def run_single_field(ctx: LoopContext, sc: LoopScenario, t_equal_s: float) -> di
         "center_W": list(sphere.center_W),
         "encoding": settings.map.encoding.model_dump(
             include={"kind", "levels", "log2_table_size", "hash_min_resolution"}
-            | {"hash_max_resolution"}
+            | {"hash_max_resolution", "coarsest_scale", "finest_scale"}
         ),
         "rays_per_step": settings.training.rays_per_field,
         "_marks": f1,

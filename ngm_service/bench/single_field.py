@@ -10,7 +10,8 @@ Choices (the paper gives only T):
   ``margin_m`` (default 1 m) so that depth seen from drifted poses still falls inside it. A point
   outside would make the ``Mapper`` instantiate a second field; :func:`check_single_field`
   turns that into an error instead of a silently different ablation.
-* Encoding: the voxel hash grid (``kind: hashgrid``) with ``T = 2^16``, the levels and features
+* Encoding (default; ``permutohedral``, the paper's own encoding, is the other choice): the
+  voxel hash grid (``kind: hashgrid``) with ``T = 2^16``, the levels and features
   per level of the base profile, ``hash_min_resolution = 16`` cells across the scene cube
   (Instant-NGP's coarsest level, ~1 m cells for an apartment) and ``hash_max_resolution =
   ceil(2048 R / r)``, so that the finest cell, ``2 R / max_res = 2 r / 2048 ~ 1 mm``, equals the
@@ -19,6 +20,9 @@ Choices (the paper gives only T):
 * Anchor: the first keyframe (``parent_rule: creator``, so later keyframes never adopt it).
   Simulated SLAM keeps the first keyframe fixed, so a loop closure does not move the field at
   all and the map must be retrained with the corrected poses.
+* Budget: ``ngm-bench loop`` gives it, by default, the training seconds per keyframe that the
+  multi-field map spent (its steps cost more: one 2^16 table, 8 corners per level), or the
+  same steps (``--sf-budget steps``).
 * Training: the same losses, optimizer and samples per ray, and the same rays per step as the
   multi-field map (``fields_per_step`` 1, ``rays_per_field`` = base ``fields_per_step x
   rays_per_field``), so one step costs about the same number of network evaluations. Only the
@@ -96,18 +100,28 @@ def dataset_sphere(ds: Any, margin_m: float = DEFAULT_MARGIN_M) -> SceneSphere:
     return scene_sphere(np.asarray(mesh.bounds), margin_m)
 
 
-def single_field_settings(settings: Any, sphere: SceneSphere) -> Any:
-    """The base ``NgmSettings`` changed into the single-field ablation (see module doc)."""
+def single_field_settings(settings: Any, sphere: SceneSphere, encoding: str = "hashgrid") -> Any:
+    """The base ``NgmSettings`` changed into the single-field ablation (see module doc).
+
+    Args:
+        settings: Base settings (the profile of the multi-field map).
+        sphere: The field's sphere.
+        encoding: ``hashgrid`` (resolutions as in the module doc) or ``permutohedral`` (the base
+            lattice scales, the finest scaled by ``r / R`` so that its cell in metres is kept).
+    """
     base_map, base_train = settings.map, settings.training
-    enc = base_map.encoding.model_copy(
-        update={
-            "kind": "hashgrid",
-            "log2_table_size": LOG2_TABLE_SIZE,
+    scale = sphere.radius_m / base_map.field_radius_m
+    if encoding == "hashgrid":
+        update: dict[str, Any] = {
             "hash_min_resolution": COARSEST_RESOLUTION,
-            "hash_max_resolution": math.ceil(
-                FIELD_FINEST_RESOLUTION * sphere.radius_m / base_map.field_radius_m
-            ),
+            "hash_max_resolution": math.ceil(FIELD_FINEST_RESOLUTION * scale),
         }
+    elif encoding == "permutohedral":
+        update = {"finest_scale": base_map.encoding.finest_scale / scale}
+    else:
+        raise ValueError(f"encoding must be 'hashgrid' or 'permutohedral', got {encoding!r}")
+    enc = base_map.encoding.model_copy(
+        update={"kind": encoding, "log2_table_size": LOG2_TABLE_SIZE, **update}
     )
     map_cfg = base_map.model_copy(
         update={

@@ -90,6 +90,15 @@ def test_single_field_is_one_unmoved_trained_field(loop_run):
     assert times == sorted(times) and s["curve_steps"] == sorted(s["curve_steps"])
 
 
+def test_single_field_gets_at_least_our_training_time(loop_run):
+    record, _ = loop_run
+    s, ours = record["single_field"], record["ours"]
+    assert s["budget"] == "time"
+    # Each keyframe trains until it has spent our seconds for that keyframe (at least one step).
+    assert s["train_s"] >= ours["train_s"] and s["gt_train_s"] >= ours["gt_train_s"]
+    assert s["steps_before_update"] >= len(record["timeline"]) and s["gt_steps"] >= 1
+
+
 def test_tsdf_is_timed_best_of_its_repeats(loop_run):
     tsdf = loop_run[0]["tsdf"]
     assert len(tsdf["reintegrate_runs_s"]) == 3
@@ -126,6 +135,17 @@ def test_single_field_settings_scale_the_hash_grid():
     train = s.training
     assert train.fields_per_step == 1
     assert train.rays_per_field == base.training.fields_per_step * base.training.rays_per_field
+
+
+def test_single_field_permutohedral_keeps_the_finest_cell_in_metres():
+    base = load_settings("cpu", device="cpu")
+    s = sf.single_field_settings(base, sf.SceneSphere((0.0, 0.0, 0.0), 4.0), "permutohedral")
+    enc = s.map.encoding
+    assert enc.kind == "permutohedral" and enc.log2_table_size == 16
+    # scale is in units of the field cube: 2 R * finest = 2 r * base finest
+    assert 2 * 4.0 * enc.finest_scale == pytest.approx(2 * 1.0 * base.map.encoding.finest_scale)
+    with pytest.raises(ValueError, match="encoding"):
+        sf.single_field_settings(base, sf.SceneSphere((0.0, 0.0, 0.0), 4.0), "voxels")
 
 
 def _kf(frame, kid, T_W_C):
