@@ -135,7 +135,9 @@ def timeline_for(plan: DemoPlan) -> tuple[Any, Any]:
     return dataset, simulate_slam(dataset, cfg)
 
 
-def _demo_settings(settings: NgmSettings, map_id: str, plan: DemoPlan) -> NgmSettings:
+def demo_settings(settings: NgmSettings, map_id: str, plan: DemoPlan) -> NgmSettings:
+    """``settings`` with the plan's training budget, lockstep, no data dir, and an embedded
+    router on a free loopback port serving ``map_id``."""
     update = _tiny(settings) if plan.tiny else {}
     training = dict(plan.training)
     if plan.iterations_per_keyframe is not None:
@@ -194,7 +196,7 @@ def _run_map(
     from ngm_frontends.replay import replay_timeline
     from ngm_service.app import start_service
 
-    service = start_service(_demo_settings(settings, map_id, plan), session=session)
+    service = start_service(demo_settings(settings, map_id, plan), session=session)
     timings: dict[str, float] = {}
     try:
         ngm = NgmClient.connect(service.endpoint, map_id, timeout_s=600.0)
