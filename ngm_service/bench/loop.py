@@ -72,6 +72,7 @@ def add_loop_parser(sub: Any) -> None:
     p.add_argument("--drift-yaw", type=float, default=None, help="drift, deg per m travelled")
     p.add_argument("--device", default=None, help="auto, cpu or cuda (default: the profile's)")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--drift-seed", type=int, default=None, help="SLAM drift seed (default --seed)")
     p.add_argument("--json", action="store_true", help="print the record as one JSON object")
     p.add_argument("--results-dir", type=Path, default=None, help="default benchmarks/results")
     p.add_argument("--no-record", action="store_true", help="do not append to the results file")
@@ -180,7 +181,8 @@ def run_loop(args: argparse.Namespace) -> dict[str, Any]:
     if iters is None:
         per_frame = settings.training.iterations_per_frame * every
         iters = tuned_iters if every == tuned_every and tuned_iters else per_frame
-    slam_kw: dict[str, Any] = {"seed": args.seed, "correction": args.correction}
+    drift_seed = args.seed if args.drift_seed is None else args.drift_seed
+    slam_kw: dict[str, Any] = {"seed": drift_seed, "correction": args.correction}
     if args.drift_trans is not None:
         slam_kw["drift_trans_m_per_m"] = args.drift_trans
     if args.drift_yaw is not None:
