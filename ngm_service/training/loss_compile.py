@@ -36,7 +36,7 @@ class CompiledLossVector:
         self._background = background
         self._key: tuple | None = None
         self._ready = False
-        self._compiled = torch.compile(loss_vector, dynamic=False) if enabled else None
+        self._compiled: Any = None  # torch.compile imports inductor: only when first needed
         self._thread: threading.Thread | None = None
 
     def __call__(self, out: Tensor, tensors: tuple[Tensor, ...]) -> Tensor:
@@ -71,6 +71,7 @@ class CompiledLossVector:
 
     def _compile(self, copies: tuple[Tensor, ...]) -> None:
         try:
+            self._compiled = torch.compile(loss_vector, dynamic=False)
             vec = self._compiled(*copies, **self._kw)
             vec[-1].backward()  # compiles the backward graph too
             self._ready = True
