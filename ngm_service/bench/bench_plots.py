@@ -11,32 +11,12 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
+from ngm_service.bench.baselines.plots import _num, _pyplot, _save  # one plot style
+
 Record = dict[str, Any]
+
 LOOP_METHODS = (("ours", "ours"), ("single_field", "single field"), ("tsdf", "TSDF"))
 COLOURS = {"ours": "C0", "single_field": "C1", "tsdf": "C2"}  # the same in every panel
-
-
-def _pyplot() -> Any:
-    """``matplotlib.pyplot`` on the non-interactive Agg backend."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    return plt
-
-
-def _num(v: Any) -> bool:
-    """A finite-or-infinite real number (not bool, not NaN)."""
-    return isinstance(v, int | float) and not isinstance(v, bool) and v == v
-
-
-def _save(fig: Any, path: Path) -> Path:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.tight_layout()
-    fig.savefig(path, dpi=100)
-    _pyplot().close(fig)
-    return path
 
 
 def _plain_log(axis: Any, subs: tuple[float, ...] = (1.0, 2.0, 5.0)) -> None:
