@@ -27,20 +27,6 @@ from collections import Counter
 import numpy as np
 
 
-def _keyframe(frame, keyframe_id: int, T_W_C: np.ndarray):
-    from ngm_service.core.types import Intrinsics, Keyframe
-
-    k = frame.intrinsics
-    return Keyframe(
-        keyframe_id=int(keyframe_id),
-        timestamp_s=float(frame.timestamp_s),
-        rgb=np.asarray(frame.rgb, np.uint8),
-        depth_m=np.asarray(frame.depth_m, np.float32),
-        intrinsics=Intrinsics(k.fx, k.fy, k.cx, k.cy, k.width, k.height),
-        T_W_C=np.asarray(T_W_C, np.float64),
-    )
-
-
 def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--poses", choices=["gt", "drift"], default="drift")
@@ -89,6 +75,7 @@ def main() -> None:
     """Run one map and print a JSON line per checkpoint."""
     import trimesh
 
+    from ngm_service.bench.quality import dataset_keyframe
     from ngm_service.config import load_settings
     from ngm_service.core.types import GraphUpdate
     from ngm_service.demo import demo_settings, drift_at_closure, timeline_for
@@ -144,7 +131,7 @@ def main() -> None:
         kind = type(event).__name__
         if kind == "KeyframeEvent":
             T_W_C = event.T_W_C_gt if args.poses == "gt" else event.frame.T_W_C
-            mapper.add_keyframe(_keyframe(event.frame, event.keyframe_id, T_W_C))
+            mapper.add_keyframe(dataset_keyframe(event.frame, event.keyframe_id, T_W_C))
             train(steps)
         elif kind == "GraphUpdateEvent" and args.poses == "drift":
             score("before_closure")

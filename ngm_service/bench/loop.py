@@ -39,7 +39,7 @@ from typing import Any
 import numpy as np
 
 from ngm_service.bench.loop_runs import LoopScenario
-from ngm_service.bench.quality import TUNED_LOCKSTEP, _Progress
+from ngm_service.bench.quality import TUNED_LOCKSTEP, _Progress, bench_runtime
 
 
 def add_loop_parser(sub: Any) -> None:
@@ -151,26 +151,12 @@ def _marks(sc: LoopScenario, points: int) -> set[int]:
 
 def run_loop(args: argparse.Namespace) -> dict[str, Any]:
     """Run the benchmark described by parsed ``ngm-bench loop`` arguments; returns the record."""
-    import torch
-
     from ngm_service.bench import loop_runs as lr
-    from ngm_service.config import load_settings
-    from ngm_service.core.device import choose_device
     from ngm_service.datasets import open_dataset
 
     log = _Progress(args.quiet)
     t_start = time.perf_counter()
-    overrides: dict[str, Any] = {"seed": args.seed}
-    if args.device:
-        overrides["device"] = args.device
-    settings = load_settings(args.profile, args.config, **overrides)
-    if settings.torch_threads:
-        torch.set_num_threads(settings.torch_threads)
-    device = choose_device(settings.device)
-    if device.type == "cpu":
-        from ngm_service.training.allocator import tune_glibc_malloc
-
-        tune_glibc_malloc()
+    settings, device = bench_runtime(args)
     ds = open_dataset(args.scene)
     if ds.gt_mesh_path is None:
         raise ValueError(f"{args.scene!r} has no ground-truth mesh to evaluate against")

@@ -12,7 +12,7 @@ from typing import Any
 
 import numpy as np
 
-from ngm_service.bench.quality import _keyframe, _Progress
+from ngm_service.bench.quality import _Progress, dataset_keyframe
 
 RECOVER_FRACTION = 0.95
 """The ablation has recovered once its F1 reaches this share of its GT-pose F1."""
@@ -201,7 +201,7 @@ def _map(
     for n, kid in enumerate(sc.ids):
         if n == 0 and on_keyframe is not None:
             on_keyframe("first", mapper, kid, poses[kid])
-        mapper.add_keyframe(_keyframe(sc.frames[kid], kid, poses[kid]))
+        mapper.add_keyframe(dataset_keyframe(sc.frames[kid], kid, poses[kid]))
         if on_keyframe is not None:
             on_keyframe("added", mapper, kid, poses[kid])
         spent = _spend(mapper, budget if isinstance(budget, int) else float(budget[kid]))

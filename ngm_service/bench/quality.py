@@ -34,13 +34,17 @@ class _Progress:
             print(f"[{time.perf_counter() - self.t0:7.1f}s] {msg}", file=sys.stderr, flush=True)
 
 
-def _keyframe(frame: Any, keyframe_id: int, T_W_C: np.ndarray) -> Any:
+def dataset_keyframe(
+    frame: Any, keyframe_id: int, T_W_C: np.ndarray, timestamp_s: float | None = None
+) -> Any:
+    """A mapper ``Keyframe`` from a dataset frame at pose ``T_W_C`` (default: the frame's
+    timestamp)."""
     from ngm_service.core.types import Intrinsics, Keyframe
 
     k = frame.intrinsics
     return Keyframe(
         keyframe_id=int(keyframe_id),
-        timestamp_s=float(frame.timestamp_s),
+        timestamp_s=float(frame.timestamp_s if timestamp_s is None else timestamp_s),
         rgb=np.asarray(frame.rgb, np.uint8),
         depth_m=np.asarray(frame.depth_m, np.float32),
         intrinsics=Intrinsics(k.fx, k.fy, k.cx, k.cy, k.width, k.height),
@@ -113,7 +117,7 @@ def _run_gt(run: _Run, ds: Any, frames: np.ndarray, every: int) -> None:
         if run.out_of_time():
             break
         frame = ds[int(i)]
-        run.ingest(_keyframe(frame, int(i), frame.T_W_C), int(i), int(frames[-1]) + 1)
+        run.ingest(dataset_keyframe(frame, int(i), frame.T_W_C), int(i), int(frames[-1]) + 1)
 
 
 def _run_drift(run: _Run, ds: Any, n_frames: int, every: int, seed: int) -> None:
@@ -130,7 +134,7 @@ def _run_drift(run: _Run, ds: Any, n_frames: int, every: int, seed: int) -> None
             if ev.keyframe_id >= n_frames or run.out_of_time():
                 break
             run.ingest(
-                _keyframe(ev.frame, ev.keyframe_id, ev.frame.T_W_C), ev.keyframe_id, n_frames
+                dataset_keyframe(ev.frame, ev.keyframe_id, ev.frame.T_W_C), ev.keyframe_id, n_frames
             )
         elif isinstance(ev, GraphUpdateEvent):
             run.graph_update(ev.seq, ev.poses, list(ev.removed))
@@ -167,21 +171,14 @@ def _evaluate(mesh: Any, ds: Any, frames_used: np.ndarray, samples: int, seed: i
     )
 
 
-def run_quality(args: argparse.Namespace) -> dict[str, Any]:
-    """Run the benchmark described by parsed ``ngm-bench quality`` arguments.
-
-    Returns:
-        The record (also appended to the results file unless ``--no-record``).
-    """
+def bench_runtime(args: argparse.Namespace) -> tuple[Any, Any]:
+    """Settings (``--profile``, ``--config``, ``--seed``, ``--device``) and the chosen torch
+    device, with the process set up for them (torch threads, glibc heap tuning on CPU)."""
     import torch
 
     from ngm_service.config import load_settings
     from ngm_service.core.device import choose_device
-    from ngm_service.datasets import open_dataset
-    from ngm_service.engine.mapper import Mapper
 
-    log = _Progress(args.quiet)
-    t_start = time.perf_counter()
     overrides: dict[str, Any] = {"seed": args.seed}
     if args.device:
         overrides["device"] = args.device
@@ -193,6 +190,23 @@ def run_quality(args: argparse.Namespace) -> dict[str, Any]:
         from ngm_service.training.allocator import tune_glibc_malloc
 
         tune_glibc_malloc()
+    return settings, device
+
+
+def run_quality(args: argparse.Namespace) -> dict[str, Any]:
+    """Run the benchmark described by parsed ``ngm-bench quality`` arguments.
+
+    Returns:
+        The record (also appended to the results file unless ``--no-record``).
+    """
+    import torch
+
+    from ngm_service.datasets import open_dataset
+    from ngm_service.engine.mapper import Mapper
+
+    log = _Progress(args.quiet)
+    t_start = time.perf_counter()
+    settings, device = bench_runtime(args)
     ds = open_dataset(args.scene)
     n_frames = len(ds) if args.max_frames is None else min(len(ds), args.max_frames)
     tuned_every, tuned_iters = TUNED_LOCKSTEP.get(args.profile, (None, None))

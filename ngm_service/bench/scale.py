@@ -22,7 +22,7 @@ from pathlib import Path
 from typing import Any
 from urllib.parse import parse_qsl, urlencode
 
-import numpy as np
+from ngm_service.bench.quality import dataset_keyframe
 
 DEFAULT_SCENE = "synthetic:apartment?width=320&height=240"
 
@@ -69,20 +69,6 @@ def rss_mb() -> float:
     except (OSError, IndexError, ValueError):
         return 0.0
     return pages * os.sysconf("SC_PAGE_SIZE") / 2**20
-
-
-def _keyframe(frame: Any, keyframe_id: int) -> Any:
-    from ngm_service.core.types import Intrinsics, Keyframe
-
-    k = frame.intrinsics
-    return Keyframe(
-        keyframe_id=int(keyframe_id),
-        timestamp_s=float(keyframe_id) / 30.0,
-        rgb=np.asarray(frame.rgb, np.uint8),
-        depth_m=np.asarray(frame.depth_m, np.float32),
-        intrinsics=Intrinsics(k.fx, k.fy, k.cx, k.cy, k.width, k.height),
-        T_W_C=np.asarray(frame.T_W_C, np.float64),
-    )
 
 
 def _quarter_medians(times_s: list[float]) -> tuple[float | None, float | None]:
@@ -150,7 +136,8 @@ def run_scale(args: argparse.Namespace) -> dict[str, Any]:
             truncated = True
             break
         t0 = time.perf_counter()
-        kf = _keyframe(ds[g % n], g)
+        frame = ds[g % n]  # laps repeat frames: the timestamp follows the keyframe count
+        kf = dataset_keyframe(frame, g, frame.T_W_C, timestamp_s=g / 30.0)
         data_s += time.perf_counter() - t0
         ingest_s, train_s, cpu_s = _step(mapper, kf, args.iterations_per_keyframe)
         if j == 0:  # compiles of the training shape run in the background: wait, keep apart
