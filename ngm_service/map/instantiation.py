@@ -79,7 +79,7 @@ def new_field_centers(
         return np.zeros((0, 3))
     cells = _unique_cells(grid_cells(unc, g, shift_m))
     if centers_W.shape[0]:
-        occupied = np.unique(grid_cells(centers_W, g, shift_m), axis=0)
+        occupied = _unique_cells(grid_cells(centers_W, g, shift_m))
         keep = ~_rows_in(cells, occupied)
         cells = cells[keep]
     return (cells + 0.5) * g - shift_m
