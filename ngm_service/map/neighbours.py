@@ -34,6 +34,7 @@ class FieldIndex:
         self._version: int | None = None
         self._tree: Any = None
         self._ids = np.empty(0, np.int64)
+        self._ids_or_missing = np.full(1, -1, np.int64)
         self._centers_W = np.empty((0, 3), np.float64)
         self.rebuilds = 0
         """How many times the tree was rebuilt (for tests and stats)."""
@@ -69,6 +70,7 @@ class FieldIndex:
             ids = ids[torch.isin(ids, self._subset)]
         centers = self._bank.centers_W()[ids.to(self._bank.centers_W().device)]
         self._ids = ids.numpy().astype(np.int64)
+        self._ids_or_missing = np.append(self._ids, -1)
         self._centers_W = centers.detach().cpu().double().numpy().reshape(-1, 3)
         self._tree = cKDTree(self._centers_W) if len(self._ids) else None
         self._version = version
@@ -94,16 +96,14 @@ class FieldIndex:
         pts = p_W.detach().cpu().numpy() if isinstance(p_W, torch.Tensor) else np.asarray(p_W)
         pts = pts.reshape(-1, 3)
         n = pts.shape[0]
-        ids = np.full((n, k), -1, np.int64)
-        dist = np.full((n, k), np.inf, np.float32)
-        if self._tree is not None and n:
-            # scipy splits a query over Python threads started per call: ~1 ms that only
-            # pays off for large queries
-            workers = self._workers if n >= _PARALLEL_MIN_POINTS else 1
-            d, j = self._tree.query(pts, k=k, distance_upper_bound=max_distance_m, workers=workers)
-            d = np.asarray(d).reshape(n, k)
-            j = np.asarray(j).reshape(n, k)
-            found = j < len(self._ids)
-            ids[found] = self._ids[j[found]]
-            dist[found] = d[found]
+        if self._tree is None or not n:
+            ids = np.full((n, k), -1, np.int64)
+            return torch.from_numpy(ids), torch.from_numpy(np.full((n, k), np.inf, np.float32))
+        # scipy splits a query over Python threads started per call: ~1 ms that only
+        # pays off for large queries
+        workers = self._workers if n >= _PARALLEL_MIN_POINTS else 1
+        d, j = self._tree.query(pts, k=k, distance_upper_bound=max_distance_m, workers=workers)
+        # scipy reports a missing neighbour as row len(ids) at distance inf
+        ids = self._ids_or_missing[np.asarray(j).reshape(n, k)]
+        dist = np.asarray(d, np.float32).reshape(n, k)
         return torch.from_numpy(ids), torch.from_numpy(dist)

@@ -13,7 +13,6 @@ that the compiled index maths sees two shapes however many points a query has.
 
 from __future__ import annotations
 
-import math
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -26,8 +25,10 @@ if TYPE_CHECKING:
 PAIR_BUCKETS = (2048, 65536)
 """Pairs per encoding call: small queries pad to the first, large ones use the second."""
 _MLP_ROW_LENGTHS = (16, 64, 256, 1024, 4096)
+_MLP_ROW_LENGTHS_NP = np.array(_MLP_ROW_LENGTHS)
 _MLP_ROW_OVERHEAD = 32  # points' worth of per-row cost (weight gather, bmm setup)
 _INT32_LIMIT = 2**31
+_SMALL_TAIL_FRACTION = 0.8  # beyond it a padded large bucket beats many small calls
 
 
 def mlp_rows(field_sorted: np.ndarray) -> tuple[np.ndarray, np.ndarray, int]:
@@ -41,9 +42,12 @@ def mlp_rows(field_sorted: np.ndarray) -> tuple[np.ndarray, np.ndarray, int]:
         each row; n: the row length (the one of ``_MLP_ROW_LENGTHS`` with least padding plus
         per-row overhead).
     """
-    uniq, first, counts = np.unique(field_sorted, return_index=True, return_counts=True)
-    costs = [float((-(-counts // n) * (n + _MLP_ROW_OVERHEAD)).sum()) for n in _MLP_ROW_LENGTHS]
-    n = _MLP_ROW_LENGTHS[int(np.argmin(costs))]
+    # runs of a sorted array (np.unique would sort it again)
+    first = np.flatnonzero(np.r_[True, field_sorted[1:] != field_sorted[:-1]])
+    uniq, counts = field_sorted[first], np.diff(np.r_[first, len(field_sorted)])
+    lengths = _MLP_ROW_LENGTHS_NP[:, None]
+    costs = (-(-counts[None, :] // lengths) * (lengths + _MLP_ROW_OVERHEAD)).sum(1)
+    n = int(_MLP_ROW_LENGTHS_NP[int(np.argmin(costs))])
     rows_per_field = -(-counts // n)
     row_start = np.cumsum(rows_per_field) - rows_per_field
     rank = np.arange(len(field_sorted)) - np.repeat(first, counts)
@@ -65,11 +69,25 @@ def _tables_and_base(bank: FieldBank, field: Tensor) -> tuple[Tensor, Tensor]:
     return table.index_select(0, uniq).reshape(-1), (local * per_field).to(torch.int32)
 
 
-def _bucket(n_pairs: int) -> int:
-    for size in PAIR_BUCKETS:
-        if n_pairs <= size:
-            return size
-    return PAIR_BUCKETS[-1]
+def bucket_chunks(n_pairs: int) -> list[tuple[int, int, int]]:
+    """``(start, stop, bucket)`` encoding calls for ``n_pairs`` pairs.
+
+    Full large buckets first; the rest goes in small buckets (a call costs about as much per
+    pair in either, plus ~0.3 ms of fixed cost, so a 15k-pair tail costs 8 small calls
+    instead of a large bucket padded 4x), unless it nearly fills a large bucket.
+    """
+    small, large = PAIR_BUCKETS[0], PAIR_BUCKETS[-1]
+    chunks, start = [], 0
+    while n_pairs - start >= large:
+        chunks.append((start, start + large, large))
+        start += large
+    rest = n_pairs - start
+    if rest > _SMALL_TAIL_FRACTION * large:
+        return [*chunks, (start, n_pairs, large)]
+    while start < n_pairs:
+        chunks.append((start, min(start + small, n_pairs), small))
+        start += small
+    return chunks
 
 
 def encode_pairs(bank: FieldBank, field: Tensor, p_W: Tensor, allow_new: bool) -> Tensor:
@@ -81,10 +99,8 @@ def encode_pairs(bank: FieldBank, field: Tensor, p_W: Tensor, allow_new: bool) -
     u3 = torch.einsum("pji,pj->ip", T[:, :3, :3], p_W - T[:, :3, 3])
     u3 = u3 * (0.5 / bank.radius_m) + 0.5
     shift = bank.shift.index_select(0, field).permute(1, 2, 0)  # [L, 3, P]
-    size = _bucket(field.shape[0])
     parts = []
-    for start in range(0, field.shape[0], size):
-        stop = min(start + size, field.shape[0])
+    for start, stop, size in bucket_chunks(field.shape[0]):
         pad = size - (stop - start)
         u_b, sh_b, base_b = u3[:, start:stop], shift[..., start:stop], base[start:stop]
         if pad:  # repeat the last pair: a valid point of a valid field
@@ -155,4 +171,4 @@ def warm_up_pairs(bank: FieldBank, wait: bool) -> None:
 
 def bucket_count(n_pairs: int) -> int:
     """Encoding calls of ``n_pairs`` pairs (for docs and tests)."""
-    return max(1, math.ceil(n_pairs / _bucket(n_pairs)))
+    return max(1, len(bucket_chunks(n_pairs)))

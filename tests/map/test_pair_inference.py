@@ -60,6 +60,13 @@ def test_several_buckets_and_padding(monkeypatch: pytest.MonkeyPatch) -> None:
     torch.testing.assert_close(got, per_field_loop(bank, field, p_W), atol=1e-5, rtol=1e-5)
     few = bank.infer_pairs(field[:10], p_W[:10])  # one padded bucket of 64
     torch.testing.assert_close(few, got[:10], atol=1e-6, rtol=1e-6)
+    # 3 full large buckets, then a short tail in small buckets (the last one padded)
+    assert pair_inference.bucket_chunks(900) == [
+        (0, 256, 256), (256, 512, 256), (512, 768, 256), (768, 832, 64), (832, 896, 64),
+        (896, 900, 64),
+    ]  # fmt: skip
+    tail = bank.infer_pairs(field[:900], p_W[:900])
+    torch.testing.assert_close(tail, got[:900], atol=1e-6, rtol=1e-6)
 
 
 def test_copied_tables_beyond_int32_offsets(monkeypatch: pytest.MonkeyPatch) -> None:
