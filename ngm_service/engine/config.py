@@ -38,9 +38,18 @@ class EngineConfig(BaseModel):
     query_thread: bool = True
     """Serve SDF and status queries on their own thread, concurrently with training (a query
     then waits only for map writes, not for a whole training step)."""
+    query_batch_points: int = Field(16_384, ge=0)
+    """SDF queries (without gradient) waiting together are answered by one evaluation of up to
+    this many points (with the query thread; 0: one by one). Concurrent planners then share the
+    fixed cost of a query instead of queueing behind each other's."""
     query_grace_s: float = Field(0.05, ge=0)
     """After answering a query, hold training this long so that the client's next query runs at
     once instead of waiting for a whole training step (0: train right away)."""
+    worker_niceness: int = Field(10, ge=0, le=19)
+    """Linux niceness of the worker thread (training, ingest) and of the threads it starts
+    (its OpenMP team, compile threads): queries and the receive threads keep the default
+    priority, so a query arriving during a training step gets the CPU first (p99 of 1,000-point
+    queries while training 18-26 ms -> 13 ms on a 2-core CPU). 0 keeps the default priority."""
     max_train_gap_s: float = Field(1.0, gt=0)
     """Under a continuous stream of queries, still run a training step at least this often."""
     idle_wait_s: float = Field(0.05, gt=0)

@@ -114,7 +114,11 @@ class MappingEngine:
             map_lock=lock,
             concurrent_queries=cfg.query_thread,
         )
-        self._queries = QueryThread(self._worker, self._lanes, lock) if cfg.query_thread else None
+        self._queries = (
+            QueryThread(self._worker, self._lanes, lock, cfg.query_batch_points)
+            if cfg.query_thread
+            else None
+        )
         if cfg.query_thread:
             mapper.write_guard = lock.write  # the optimizer's write-back of each step
         self._stop = threading.Event()

@@ -6,6 +6,7 @@ the :class:`~ngm_service.engine.map_lock.MapLock` for each query, and the worker
 for the parts of its work that change the map (the optimizer's write-back of a step, ingest,
 graph updates, reset) or share its caches (the units of mesh and render queries). Torch
 kernels release the GIL, so a query runs on the core that the step's Python code leaves free.
+SDF queries that wait together are answered by one evaluation (``engine.query_batch``).
 """
 
 from __future__ import annotations
@@ -13,10 +14,12 @@ from __future__ import annotations
 import logging
 import queue
 import threading
-from typing import TYPE_CHECKING
+from collections.abc import Callable
+from typing import TYPE_CHECKING, Any
 
 from ngm_service.engine.commands import Lanes
 from ngm_service.engine.map_lock import MapLock
+from ngm_service.engine.query_batch import take_batch
 
 if TYPE_CHECKING:
     from ngm_service.engine.worker import Worker
@@ -33,12 +36,15 @@ class QueryThread:
         worker: Runs each query (``Worker.execute_fast``) and learns when queries arrive.
         lanes: The engine's queues (only ``fast`` is read).
         lock: Shared with the worker.
+        batch_points: Point budget of one evaluation shared by waiting SDF queries
+            (``engine.query_batch``; 0 serves them one by one).
     """
 
-    def __init__(self, worker: Worker, lanes: Lanes, lock: MapLock) -> None:
+    def __init__(self, worker: Worker, lanes: Lanes, lock: MapLock, batch_points: int = 0) -> None:
         self._worker = worker
         self._lanes = lanes
         self._lock = lock
+        self._batch_points = batch_points
         self._thread: threading.Thread | None = None
 
     def start(self, stop: threading.Event, drain: threading.Event) -> None:
@@ -62,8 +68,14 @@ class QueryThread:
                 if drain.is_set():
                     return
                 continue
-            try:
-                with self._lock.query():
-                    self._worker.execute_fast(cmd)
-            except Exception:  # execute_fast resolves the future; this is a bug, keep serving
-                logger.exception("query thread: unexpected failure")
+            batch, others = take_batch(cmd, self._lanes.fast, self._batch_points)
+            self._serve(self._worker.execute_batch, batch)
+            for other in others:
+                self._serve(self._worker.execute_fast, other)
+
+    def _serve(self, run: Callable[[Any], None], arg: Any) -> None:
+        try:
+            with self._lock.query():
+                run(arg)
+        except Exception:  # the worker resolves the futures; this is a bug, keep serving
+            logger.exception("query thread: unexpected failure")

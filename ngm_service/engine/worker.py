@@ -48,7 +48,9 @@ from ngm_service.engine.commands import (
 )
 from ngm_service.engine.config import EngineConfig
 from ngm_service.engine.map_lock import MapLock
+from ngm_service.engine.query_batch import answer_batch
 from ngm_service.engine.slow_jobs import SlowJob, slow_job
+from ngm_service.engine.thread_priority import lower_thread_priority
 
 logger = logging.getLogger(__name__)
 
@@ -131,6 +133,7 @@ class Worker:
             drain: Stop training; return when every queue is empty.
         """
         self.check_memory()
+        lower_thread_priority(self._cfg.worker_niceness)
         while not stop.is_set():
             self._lanes.wake.clear()
             busy = self.turn(train=not drain.is_set())
@@ -181,6 +184,23 @@ class Worker:
         self._queries_running += 1  # no new training step starts meanwhile (see below)
         try:
             self._execute(cmd, self._run_fast)
+        finally:
+            self._queries_running -= 1
+            self.note_query()
+
+    def execute_batch(self, cmds: list[Command]) -> None:
+        """Answer SDF queries (without gradient) by one evaluation at their concatenated points
+        (``engine.query_batch``); if it fails, each query runs on its own so that a failure
+        reaches only the query that caused it."""
+        if len(cmds) == 1:
+            self.execute_fast(cmds[0])
+            return
+        self._queries_running += 1
+        try:
+            live = [c for c in cmds if self._start(c)]
+            if live:
+                answer_batch(self.mapper, live, lambda c: self._execute_started(c, self._run_fast))
+                self.version = self.mapper.map_version
         finally:
             self._queries_running -= 1
             self.note_query()
@@ -290,8 +310,10 @@ class Worker:
         return True
 
     def _execute(self, cmd: Command, run: Callable[[Command], Any]) -> None:
-        if not self._start(cmd):
-            return
+        if self._start(cmd):
+            self._execute_started(cmd, run)
+
+    def _execute_started(self, cmd: Command, run: Callable[[Command], Any]) -> None:
         try:
             result = run(cmd)
         except Exception as exc:  # the future carries it to the transport

@@ -28,6 +28,9 @@ class TransportConfig(BaseModel):
     """Largest SDF query accepted, points."""
     receive_threads: int = Field(2, ge=1, le=16)
     """Threads that decode and validate requests per endpoint group."""
+    sdf_receive_threads: int = Field(8, ge=1, le=64)
+    """Threads serving SDF requests: each waits for its answer, so this bounds the SDF queries
+    in the engine at once; concurrent ones are evaluated together (engine.query_batch_points)."""
     channel_size: int = Field(64, ge=1)
     """Bound of every FifoChannel handler."""
     ingest_timeout_s: float = Field(30.0, gt=0)

@@ -71,7 +71,7 @@ class NgmServer:
         return {
             k.keyframe: (h.keyframe, n),
             k.graph: (h.graph, 1),
-            k.sdf: (h.sdf, n),
+            k.sdf: (h.sdf, self.cfg.sdf_receive_threads),
             k.mesh: (h.mesh, 1),
             k.render: (h.render, 1),
             k.status: (h.status, 1),
