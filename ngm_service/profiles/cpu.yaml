@@ -5,7 +5,10 @@ map:
   truncation_m: 0.1
   encoding:
     kind: permutohedral
-    levels: 16
+    # the paper's 16 levels minus the 4 finest (lattice spacing below 2.3 mm, finer than the
+    # 5 cm F1 threshold and the 2 cm mesh can use): same office0 F1, 25 % less encoding work
+    levels: 12
+    finest_scale: 0.0011659144011798323  # = the paper's level 12 of 16 (geomspace 1 .. 1e-4)
     features_per_level: 2
     log2_table_size: 12
 training:
