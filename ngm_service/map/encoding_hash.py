@@ -42,9 +42,9 @@ class HashGridEncoding(Encoding):
         # Sub-cell shift per level (in cells), so that fields do not share cell boundaries.
         return torch.rand(n, self.levels, 3, generator=generator)
 
-    def index_maths(
+    def vertex_lists(
         self, u: Tensor, shift: Tensor, base: Tensor | None = None
-    ) -> tuple[Tensor, Tensor]:
+    ) -> tuple[list[Tensor], list[Tensor]]:
         B = u.shape[0]
         dev = u.device
         res = self._res.to(dev)[None, :, None, None]  # [1, L, 1, 1]
@@ -73,7 +73,7 @@ class HashGridEncoding(Encoding):
             h = (h ^ (((ci[2] & mask) * self._primes[2]) & mask)) & mask
             idx_c.append(torch.where(dense, h_dense, h) + off)
             w_c.append(wi[0] * wi[1] * wi[2])
-        return torch.stack(idx_c, dim=2), torch.stack(w_c, dim=2)
+        return idx_c, w_c
 
 
 def reference_hashgrid(

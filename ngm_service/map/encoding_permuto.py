@@ -48,9 +48,9 @@ class PermutohedralEncoding(Encoding):
     def shift_init(self, n: int, generator: torch.Generator) -> Tensor:
         return torch.randn(n, self.levels, 3, generator=generator) * SHIFT_STD
 
-    def index_maths(
+    def vertex_lists(
         self, u: Tensor, shift: Tensor, base: Tensor | None = None
-    ) -> tuple[Tensor, Tensor]:
+    ) -> tuple[list[Tensor], list[Tensor]]:
         B = u.shape[0]
         sf = self._sf.to(u.device)
         u_t = u.transpose(1, 2)  # [B, 3, N]
@@ -74,7 +74,7 @@ class PermutohedralEncoding(Encoding):
         # Residuals in rank order, D_j = delta_i of the coordinate with rank 3 - j, then
         # b_j = D_j - D_{j-1}. Selects instead of a scatter: inductor fuses them (2x faster).
         D = [sum(torch.where(rank[i] == 3 - j, delta[i], 0.0) for i in range(4)) for j in range(4)]
-        w = torch.stack([1.0 + D[0] - D[3], D[1] - D[0], D[2] - D[1], D[3] - D[2]], dim=2)
+        w = [1.0 + D[0] - D[3], D[1] - D[0], D[2] - D[1], D[3] - D[2]]
         off = self._level_offsets(B, u.device, base)  # [B, L, 1 or N], folded into each vertex
         rem0_i = [r.to(torch.int32) for r in rem0[:3]]
         return self._hash(rem0_i, rank[:3], off), w
@@ -98,8 +98,8 @@ class PermutohedralEncoding(Encoding):
                 r[j] = r[j] + (1 - lt)
         return r
 
-    def _hash(self, rem0: list[Tensor], rank: list[Tensor], offset: Tensor) -> Tensor:
-        """``[B, L, 4, N]`` int32 rows (hash + table ``offset``) of the 4 simplex vertices."""
+    def _hash(self, rem0: list[Tensor], rank: list[Tensor], offset: Tensor) -> list[Tensor]:
+        """4 ``[B, L, N]`` int32 rows (hash + table ``offset``) of the simplex vertices."""
         mask = self.table_size - 1
         verts = []
         for vtx in range(4):
@@ -109,7 +109,7 @@ class PermutohedralEncoding(Encoding):
                 term = (key & mask) * self._primes[i]
                 h = term if h is None else h + term
             verts.append((h & mask) + offset)
-        return torch.stack(verts, dim=2)
+        return verts
 
 
 def reference_permutohedral(
