@@ -150,29 +150,43 @@ class CompiledOrEager:
         for t in list(self._threads):
             t.join(timeout_s)
 
+    def _key(self, args: tuple) -> tuple:
+        key = tuple((tuple(a.shape), a.stride(), a.dtype, a.device) for a in args)
+        if self.dynamic_first_dim:
+            key = ((None, *key[0][0][1:]), *key[0][1:]), *key[1:]
+        return key
+
+    def prepare(self, *args) -> bool:
+        """Start compiling for the signature of ``args`` without running anything else.
+
+        Returns:
+            Whether the signature is compiled or compiling (false: eager only).
+        """
+        if not self.active:
+            return False
+        key = self._key(args)
+        if key in self._ready:
+            return True
+        if len(self._ready) >= self.max_shapes:
+            return False
+        self._ready[key] = False
+        if self.background:
+            copies = tuple(a.detach().clone() for a in args)
+            name = f"ngm-compile-{self.name}"
+            t = threading.Thread(target=self._compile, args=(key, copies), daemon=True, name=name)
+            self._threads.append(t)
+            t.start()
+        else:
+            self._compile(key, args)
+        return True
+
     def __call__(self, *args, allow_new: bool = True):
         """Run compiled where ready; ``allow_new=False`` never starts a new compile."""
         if not self.active:
             return self.eager(*args)
-        key = tuple((tuple(a.shape), a.stride(), a.dtype, a.device) for a in args)
-        if self.dynamic_first_dim:
-            key = ((None, *key[0][0][1:]), *key[0][1:]), *key[1:]
-        if key not in self._ready:
-            if not allow_new or len(self._ready) >= self.max_shapes:
-                return self.eager(*args)
-            self._ready[key] = False
-            if self.background:
-                copies = tuple(a.detach().clone() for a in args)
-                t = threading.Thread(
-                    target=self._compile,
-                    args=(key, copies),
-                    daemon=True,
-                    name=f"ngm-compile-{self.name}",
-                )
-                self._threads.append(t)
-                t.start()
-            else:
-                self._compile(key, args)
+        key = self._key(args)
+        if key not in self._ready and not (allow_new and self.prepare(*args)):
+            return self.eager(*args)
         if not self._ready[key] or not self.active:
             return self.eager(*args)
         try:
@@ -331,6 +345,14 @@ class Encoding(ABC):
     def compile_active(self) -> bool:
         """True while the compiled encoding is in use (false after a fallback)."""
         return self._train_fn.active and self._infer_fn.active
+
+    def prepare_inference(
+        self, u: Tensor, table: Tensor, shift: Tensor, base: Tensor | None = None
+    ) -> None:
+        """Start compiling the inference kernel for the shapes of :meth:`encode`'s arguments,
+        without evaluating (a service warms up without a slow eager evaluation)."""
+        flat = table.reshape(-1)
+        self._infer_fn.prepare(*((flat, u, shift) if base is None else (flat, u, shift, base)))
 
     def encode(
         self,

@@ -90,8 +90,13 @@ def bucket_chunks(n_pairs: int) -> list[tuple[int, int, int]]:
     return chunks
 
 
-def encode_pairs(bank: FieldBank, field: Tensor, p_W: Tensor, allow_new: bool) -> Tensor:
-    """``[L * C, P]`` features of pairs (any order), bucket by bucket."""
+def encode_pairs(
+    bank: FieldBank, field: Tensor, p_W: Tensor, allow_new: bool, prepare_only: bool = False
+) -> Tensor | None:
+    """``[L * C, P]`` features of pairs (any order), bucket by bucket.
+
+    ``prepare_only`` starts the compiles of the buckets' shapes and returns None instead.
+    """
     table, base = _tables_and_base(bank, field)
     T = bank.T_W_F.index_select(0, field)  # [P, 4, 4]
     # u = R^T (p - t) / (2 r) + 1/2, built as [3, P] rows so the index maths reads
@@ -107,14 +112,14 @@ def encode_pairs(bank: FieldBank, field: Tensor, p_W: Tensor, allow_new: bool) -
             u_b = torch.cat([u_b, u_b[:, -1:].expand(3, pad)], dim=1)
             sh_b = torch.cat([sh_b, sh_b[..., -1:].expand(*sh_b.shape[:2], pad)], dim=2)
             base_b = torch.cat([base_b, base_b[-1:].expand(pad)])
-        feat = bank.encoding.encode(
-            u_b.contiguous()[None].transpose(1, 2),
-            table,
-            sh_b.contiguous()[None],
-            allow_new,
-            base=base_b[None],
-        )
+        args = (u_b.contiguous()[None].transpose(1, 2), table, sh_b.contiguous()[None])
+        if prepare_only:
+            bank.encoding.prepare_inference(*args, base=base_b[None])
+            continue
+        feat = bank.encoding.encode(*args, allow_new, base=base_b[None])
         parts.append(feat[0, :, : stop - start])
+    if prepare_only:
+        return None
     return parts[0] if len(parts) == 1 else torch.cat(parts, dim=1)
 
 
@@ -152,19 +157,25 @@ def infer_pairs(bank: FieldBank, field: Tensor, p_W: Tensor, *, allow_new: bool 
     order = torch.argsort(field, stable=True)
     field_s = field[order]
     feat = encode_pairs(bank, field_s, p_W[order], allow_new)
+    assert feat is not None
     out = torch.empty((field.shape[0], 4), device=p_W.device)
     out[order] = mlp_pairs(bank, field_s, feat)
     return out
 
 
 def warm_up_pairs(bank: FieldBank, wait: bool) -> None:
-    """Compile (when enabled) the encoding for every pair bucket."""
+    """Compile (when enabled) the encoding for every pair bucket.
+
+    Only starts the compiles (no evaluation: an eager 65k-pair bucket takes about a second on a
+    2-core CPU, which a service's first query would wait for); ``wait`` blocks until done.
+    """
     ids = bank.alive_ids()
     fid = int(ids[0]) if ids.numel() else 0
     for size in PAIR_BUCKETS:
         field = torch.full((size,), fid, dtype=torch.long, device=bank.device)
         p_W = bank.T_W_F[fid, :3, 3].expand(size, 3).contiguous()
-        infer_pairs(bank, field, p_W, allow_new=True)
+        with torch.no_grad():
+            encode_pairs(bank, field, p_W, allow_new=True, prepare_only=True)
     if wait:
         bank.encoding.wait_compiled()
 

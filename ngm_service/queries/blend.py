@@ -213,6 +213,8 @@ def blend(
     if not parts:
         empty = p_W.new_zeros((0,))
         return Blended(empty, p_W.new_zeros((0, 3)) if with_color else None, empty.bool())
+    if len(parts) == 1:
+        return parts[0]
     return Blended(
         s=torch.cat([b.s for b in parts]),
         rgb=torch.cat([b.rgb for b in parts]) if with_color else None,
