@@ -109,6 +109,11 @@ def test_compiled_pairs_match_eager(monkeypatch: pytest.MonkeyPatch) -> None:
     torch.testing.assert_close(compiled.infer_pairs(field, p_W), want, atol=1e-5, rtol=1e-5)
     if not compiled.encoding.compile_active:
         pytest.skip("torch.compile is unavailable here; the eager fallback was used")
+    # the warm-up compiled exactly the shapes that queries use (no evaluation, no new shape)
+    ready = compiled.encoding._infer_fn._ready
+    assert list(ready.values()) == [True, True]
+    compiled.infer_pairs(field[:10], p_W[:10], compile_new_shapes=True)
+    assert len(ready) == 2
     for bank in (eager, compiled):  # growth reallocates the tables: no recompile needed
         bank.add_fields(torch.rand(20, 3), [3] * 20)
     torch.testing.assert_close(
