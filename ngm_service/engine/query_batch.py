@@ -11,6 +11,7 @@ blend is per point); only the float rounding of the batched MLP may differ (~1e-
 
 from __future__ import annotations
 
+import logging
 import queue
 from collections.abc import Callable
 from typing import Any
@@ -20,54 +21,68 @@ import numpy as np
 from ngm_service.core.types import SdfResult
 from ngm_service.engine.commands import Command, QuerySdf
 
+logger = logging.getLogger(__name__)
 
-def batchable(cmd: Command, max_points: int) -> bool:
-    """Whether ``cmd`` may share an evaluation (an SDF query without gradient, small enough)."""
-    return (
-        isinstance(cmd, QuerySdf)
-        and not cmd.with_grad
-        and np.asarray(cmd.p_W).reshape(-1, 3).shape[0] <= max_points
-    )
+
+def point_count(cmd: Command) -> int | None:
+    """Points of an SDF query that may share an evaluation, or None.
+
+    Only numpy ``[N, 3]`` queries without gradient qualify (what the transport hands over);
+    anything else runs on its own, where a malformed query fails only its own future.
+    """
+    if not isinstance(cmd, QuerySdf) or cmd.with_grad:
+        return None
+    p = cmd.p_W
+    if not isinstance(p, np.ndarray) or p.ndim != 2 or p.shape[1] != 3:
+        return None
+    return int(p.shape[0])
 
 
 def take_batch(
     first: Command, lane: queue.Queue[Command], max_points: int
-) -> tuple[list[Command], list[Command]]:
+) -> tuple[list[Command], list[Command], Command | None]:
     """``first`` and the queries waiting in ``lane`` now that may join its evaluation.
+
+    Looks at most at the commands queued when it is called (a steady stream cannot keep it
+    scanning).
 
     Args:
         first: The command just taken from the lane.
-        lane: The fast lane; commands waiting in it are taken (none is left behind: those that
-            cannot join come back in ``others``, in their order).
+        lane: The fast lane; the commands looked at are taken from it (none is dropped).
         max_points: Point budget of one evaluation (0 disables batching).
 
     Returns:
-        ``(batch, others)``: the commands of one evaluation (``[first]`` alone when it cannot
-        share), and the commands taken meanwhile that run on their own afterwards.
+        ``(batch, others, carry)``: the commands of one evaluation (``[first]`` alone when it
+        cannot share); the commands taken meanwhile that cannot share, to run on their own
+        after it, in their order; and a query that would have overflowed the budget, to start
+        the next batch (or None).
     """
-    if max_points <= 0 or not batchable(first, max_points):
-        return [first], []
+    n_first = point_count(first)
+    if max_points <= 0 or n_first is None or n_first > max_points:
+        return [first], [], None
     batch: list[Command] = [first]
     others: list[Command] = []
-    total = _points(first)
-    while total < max_points:
+    total = n_first
+    for _ in range(lane.qsize()):
         try:
             cmd = lane.get_nowait()
         except queue.Empty:
             break
-        if batchable(cmd, max_points - total):
-            batch.append(cmd)
-            total += _points(cmd)
-        else:
+        n = point_count(cmd)
+        if n is None or n > max_points:
             others.append(cmd)
-            if batchable(cmd, max_points):  # too big for what is left: the budget is spent
-                break
-    return batch, others
+        elif total + n > max_points:
+            return batch, others, cmd
+        else:
+            batch.append(cmd)
+            total += n
+    return batch, others, None
 
 
 def _points(cmd: Command) -> int:
-    assert isinstance(cmd, QuerySdf)
-    return int(np.asarray(cmd.p_W).reshape(-1, 3).shape[0])
+    n = point_count(cmd)
+    assert n is not None
+    return n
 
 
 def split_result(whole: SdfResult, cmds: list[QuerySdf]) -> list[SdfResult]:
@@ -89,17 +104,20 @@ def concatenated_points(cmds: list[QuerySdf]) -> np.ndarray:
 def answer_batch(mapper: Any, cmds: list[Command], run_one: Callable[[Command], None]) -> None:
     """Resolve the futures of started SDF queries from one ``mapper.sdf`` at all their points.
 
-    If the evaluation fails, ``run_one`` answers each query on its own, so that an error
-    reaches only the query that caused it.
+    If the evaluation fails (or answers the wrong number of points), ``run_one`` answers each
+    query on its own, so that an error reaches only the query that caused it.
     """
     sdf_cmds = [c for c in cmds if isinstance(c, QuerySdf)]
     try:
-        whole = mapper.sdf(
-            concatenated_points(sdf_cmds), with_color=any(c.with_color for c in sdf_cmds)
-        )
-    except Exception:  # find the culprit
+        pts = concatenated_points(sdf_cmds)
+        whole = mapper.sdf(pts, with_color=any(c.with_color for c in sdf_cmds))
+        if whole.sdf_m.shape[0] != pts.shape[0]:
+            raise RuntimeError(f"{whole.sdf_m.shape[0]} answers for {pts.shape[0]} points")
+        results = split_result(whole, sdf_cmds)
+    except Exception as exc:  # find the culprit
+        logger.debug("batched SDF evaluation failed (%s); answering one by one", exc)
         for c in sdf_cmds:
             run_one(c)
         return
-    for c, result in zip(sdf_cmds, split_result(whole, sdf_cmds), strict=True):
+    for c, result in zip(sdf_cmds, results, strict=True):
         c.future.set_result(result)

@@ -17,7 +17,7 @@ import threading
 from collections.abc import Callable
 from typing import TYPE_CHECKING, Any
 
-from ngm_service.engine.commands import Lanes
+from ngm_service.engine.commands import Command, Lanes
 from ngm_service.engine.map_lock import MapLock
 from ngm_service.engine.query_batch import take_batch
 
@@ -33,7 +33,8 @@ class QueryThread:
     """Serves the fast lane on a thread of its own.
 
     Args:
-        worker: Runs each query (``Worker.execute_fast``) and learns when queries arrive.
+        worker: Runs each query (``Worker.execute_fast``, or ``Worker.execute_batch`` for SDF
+            queries that share an evaluation) and learns when queries arrive.
         lanes: The engine's queues (only ``fast`` is read).
         lock: Shared with the worker.
         batch_points: Point budget of one evaluation shared by waiting SDF queries
@@ -61,14 +62,22 @@ class QueryThread:
 
     def run(self, stop: threading.Event, drain: threading.Event) -> None:
         """The loop (the thread's target)."""
-        while not stop.is_set():
+        carry: Command | None = None  # a query taken from the lane that starts the next batch
+        while carry is not None or not stop.is_set():
+            if carry is None:
+                try:
+                    cmd = self._lanes.fast.get(timeout=_POLL_S)
+                except queue.Empty:
+                    if drain.is_set():
+                        return
+                    continue
+            else:
+                cmd, carry = carry, None
             try:
-                cmd = self._lanes.fast.get(timeout=_POLL_S)
-            except queue.Empty:
-                if drain.is_set():
-                    return
-                continue
-            batch, others = take_batch(cmd, self._lanes.fast, self._batch_points)
+                batch, others, carry = take_batch(cmd, self._lanes.fast, self._batch_points)
+            except Exception:  # a bug; never lose the command
+                logger.exception("query thread: batching failed")
+                batch, others, carry = [cmd], [], None
             self._serve(self._worker.execute_batch, batch)
             for other in others:
                 self._serve(self._worker.execute_fast, other)

@@ -7,7 +7,9 @@ import threading
 import time
 
 import numpy as np
+import pytest
 
+from ngm_service.core.errors import InvalidInput
 from ngm_service.engine import GetStatus, MappingEngine, QuerySdf
 from ngm_service.engine.config import EngineConfig
 from ngm_service.engine.mapper import Mapper
@@ -28,15 +30,30 @@ def test_take_batch_joins_sdf_queries_and_keeps_the_others_in_order() -> None:
     lane: queue.Queue = queue.Queue()
     status, grad = GetStatus(), _sdf(5, 2, with_grad=True)
     a, b, big = _sdf(40, 3), _sdf(50, 4, with_color=True), _sdf(500, 5)
-    for cmd in (status, a, grad, b, big):
+    bad = QuerySdf(np.zeros(4, np.float32))  # not [N, 3]: runs alone (and fails alone)
+    for cmd in (status, a, grad, bad, b, big):
         lane.put(cmd)
     first = _sdf(10, 1)
-    batch, others = take_batch(first, lane, max_points=200)
+    batch, others, carry = take_batch(first, lane, max_points=200)
     assert batch == [first, a, b]
-    assert others == [status, grad, big]  # big does not fit in what is left
-    assert lane.empty()
-    assert take_batch(first, lane, max_points=0) == ([first], [])
-    assert take_batch(grad, lane, max_points=200) == ([grad], [])
+    assert others == [status, grad, bad, big]  # big never fits the budget
+    assert carry is None and lane.empty()
+    assert take_batch(first, lane, max_points=0) == ([first], [], None)
+    assert take_batch(grad, lane, max_points=200) == ([grad], [], None)
+
+
+def test_take_batch_carries_the_query_that_overflows_the_budget() -> None:
+    lane: queue.Queue = queue.Queue()
+    a, b, c = _sdf(60, 1), _sdf(60, 2), _sdf(60, 3)
+    for cmd in (a, b, c):
+        lane.put(cmd)
+    first = _sdf(60, 0)
+    batch, others, carry = take_batch(first, lane, max_points=150)
+    assert batch == [first, a] and others == [] and carry is b
+    assert list(lane.queue) == [c]  # left for the next batch, which starts with ``carry``
+
+
+POISON_M = 99.0
 
 
 class _GatedMapper(Mapper):
@@ -55,6 +72,8 @@ class _GatedMapper(Mapper):
         if len(self.sizes) == 1:
             self.entered.set()
             self.gate.wait(10.0)
+        if (np.asarray(p_W) == POISON_M).any():  # stands for any evaluation failure
+            raise InvalidInput("points: poisoned")
         return super().sdf(p_W, **kw)
 
 
@@ -84,3 +103,27 @@ def test_waiting_queries_share_one_evaluation_with_identical_answers() -> None:
         if cmd.with_color:
             assert np.abs(got.color.astype(int) - alone.color.astype(int)).max() <= 1
     assert results[0].observed.any()  # the points lie in the wall's fields
+
+
+def test_a_failing_query_fails_alone() -> None:
+    mapper = _GatedMapper()
+    mapper.add_keyframe(_wall_keyframe(0))
+    engine = MappingEngine(mapper, EngineConfig(mode="lockstep", query_batch_points=1000))
+    engine.start()
+    try:
+        blocker = engine.submit(_sdf(10, 0))
+        assert mapper.entered.wait(5.0)
+        poisoned = _sdf(20, 1)
+        poisoned.p_W[3] = POISON_M
+        cmds = [_sdf(30, 2), poisoned, _sdf(40, 3)]
+        futures = [engine.submit(c) for c in cmds]
+        mapper.gate.set()
+        blocker.result(10.0)
+        assert futures[0].result(10.0).sdf_m.shape == (30,)
+        with pytest.raises(InvalidInput, match="poisoned"):
+            futures[1].result(10.0)
+        assert futures[2].result(10.0).sdf_m.shape == (40,)
+    finally:
+        mapper.gate.set()
+        engine.stop(5.0)
+    assert mapper.sizes == [10, 90, 30, 20, 40]  # the batch failed, then one by one

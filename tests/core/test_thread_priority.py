@@ -8,7 +8,7 @@ import threading
 
 import pytest
 
-from ngm_service.engine.thread_priority import lower_thread_priority
+from ngm_service.core.thread_priority import lower_thread_priority
 
 pytestmark = pytest.mark.skipif(not sys.platform.startswith("linux"), reason="Linux niceness")
 
@@ -25,8 +25,10 @@ def test_niceness_applies_to_the_thread_and_its_children_only() -> None:
 
     def worker() -> None:
         seen["before"] = _nice(threading.get_native_id())
-        seen["set"] = lower_thread_priority(5)
+        seen["set"] = lower_thread_priority(seen["before"] + 5)
         seen["after"] = _nice(threading.get_native_id())
+        seen["again"] = lower_thread_priority(seen["before"] + 2)  # already nicer: unchanged
+        seen["after_again"] = _nice(threading.get_native_id())
         t = threading.Thread(target=child)
         t.start()
         t.join()
@@ -36,6 +38,7 @@ def test_niceness_applies_to_the_thread_and_its_children_only() -> None:
     t.join()
     assert seen["set"] is True
     assert seen["after"] == min(19, seen["before"] + 5)
+    assert seen["again"] is True and seen["after_again"] == seen["after"]
     assert seen["child"] == seen["after"]
     assert _nice(threading.get_native_id()) == seen["before"]  # this thread is untouched
     assert lower_thread_priority(0) is False
