@@ -46,10 +46,11 @@ class EngineConfig(BaseModel):
     """After answering a query, hold training this long so that the client's next query runs at
     once instead of waiting for a whole training step (0: train right away)."""
     worker_niceness: int = Field(10, ge=0, le=19)
-    """Linux niceness of the worker thread (training, ingest) and of the threads it starts
-    (its OpenMP team, compile threads): queries and the receive threads keep the default
-    priority, so a query arriving during a training step gets the CPU first (p99 of 1,000-point
-    queries while training 18-26 ms -> 13 ms on a 2-core CPU). 0 keeps the default priority."""
+    """Least Linux niceness of the worker thread (training, ingest, mesh/render units) and of
+    the OpenMP team it starts: the query and receive threads keep the default priority, so a
+    query arriving during a training step gets the cores first (1,000-point p99 while training
+    18-26 -> 13 ms on a 2-core CPU). Other normal-priority work on the host (a SLAM front-end)
+    also goes first. 0 keeps the default priority."""
     max_train_gap_s: float = Field(1.0, gt=0)
     """Under a continuous stream of queries, still run a training step at least this often."""
     idle_wait_s: float = Field(0.05, gt=0)

@@ -32,6 +32,7 @@ from dataclasses import dataclass
 from typing import Any
 
 from ngm_service.core.errors import DeadlineExceeded, NotReady
+from ngm_service.core.thread_priority import lower_thread_priority
 from ngm_service.engine.commands import (
     ApplyGraphUpdate,
     Command,
@@ -50,7 +51,6 @@ from ngm_service.engine.config import EngineConfig
 from ngm_service.engine.map_lock import MapLock
 from ngm_service.engine.query_batch import answer_batch
 from ngm_service.engine.slow_jobs import SlowJob, slow_job
-from ngm_service.engine.thread_priority import lower_thread_priority
 
 logger = logging.getLogger(__name__)
 
@@ -202,6 +202,9 @@ class Worker:
                 answer_batch(self.mapper, live, lambda c: self._execute_started(c, self._run_fast))
                 self.version = self.mapper.map_version
         finally:
+            for c in cmds:  # a bug must not leave a client waiting for ever
+                if c.future.running():
+                    c.future.set_exception(RuntimeError("query batch failed"))
             self._queries_running -= 1
             self.note_query()
 

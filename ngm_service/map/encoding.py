@@ -19,10 +19,13 @@ from concurrent.futures import ThreadPoolExecutor
 import torch
 from torch import Tensor
 
+from ngm_service.core.thread_priority import lower_thread_priority
 from ngm_service.map.config import EncodingConfig
 
 logger = logging.getLogger(__name__)
 
+COMPILE_NICENESS = 15
+"""Niceness of background compile threads (Linux): below queries and training."""
 _POOL: ThreadPoolExecutor | None = None
 _POOL_LOCK = threading.Lock()
 
@@ -130,6 +133,8 @@ class CompiledOrEager:
         self.active = False
 
     def _compile(self, key: tuple, args: tuple) -> None:
+        if self.background:  # a compile takes seconds of CPU: after queries and training
+            lower_thread_priority(COMPILE_NICENESS)
         try:
             with self._lock:
                 if self._compiled is None:
