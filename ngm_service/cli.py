@@ -105,6 +105,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``ngm-service`` console script."""
     args = _parser().parse_args(argv)
     from ngm_service.config import SettingsError
+    from ngm_service.core.errors import IncompatibleState
 
     try:
         if args.command == "dump-config":
@@ -123,6 +124,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         if args.command == "status":
             return app.status(args)
     except SettingsError as exc:
+        print(f"ngm-service: {exc}", file=sys.stderr)
+        return 2
+    except IncompatibleState as exc:  # e.g. a data dir written with other encoding settings
         print(f"ngm-service: {exc}", file=sys.stderr)
         return 2
     return 2

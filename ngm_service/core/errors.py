@@ -27,3 +27,7 @@ class Overloaded(NgmServiceError):
 
 class DeadlineExceeded(NgmServiceError):
     """A request's deadline passed before it ran."""
+
+
+class IncompatibleState(NgmServiceError):
+    """Stored state (e.g. a checkpoint) that the current settings cannot load."""

@@ -15,6 +15,7 @@ from collections.abc import Sequence
 import torch
 from torch import Tensor
 
+from ngm_service.core.errors import IncompatibleState
 from ngm_service.map import pair_inference
 from ngm_service.map.config import MapConfig
 from ngm_service.map.encoding import make_encoding
@@ -266,7 +267,13 @@ class FieldBank:
         }
 
     def load_state_dict(self, d: dict) -> None:
-        """Restore from :meth:`state_dict` (same configuration)."""
+        """Restore from :meth:`state_dict` (same configuration).
+
+        Raises:
+            IncompatibleState: The state's tables or MLPs have other shapes than these settings
+                give (e.g. another number of encoding levels); nothing is changed.
+        """
+        self._check_shapes(d)
         dev = self.device
         self.capacity = int(d["capacity"])
         self.version = int(d["version"])
@@ -278,6 +285,20 @@ class FieldBank:
             k: (m.to(dev).clone(), v.to(dev).clone()) for k, (m, v) in d["moments"].items()
         }
         self._gen.set_state(d["generator"])
+
+    def _check_shapes(self, d: dict) -> None:
+        want = dict(self._shapes())
+        want["shift"] = (self.encoding.levels, 3)
+        got = {k: tuple(v.shape[1:]) for k, v in d["params"].items()}
+        got["shift"] = tuple(d["shift"].shape[1:])
+        bad = {k: (got.get(k), w) for k, w in want.items() if got.get(k) != w}
+        if bad:
+            detail = ", ".join(f"{k} {g} (settings: {w})" for k, (g, w) in bad.items())
+            raise IncompatibleState(
+                f"stored map has other field shapes: {detail}; map.encoding (levels, "
+                "features_per_level, log2_table_size) and map.hidden_dim must match the "
+                "settings it was written with (or use another data dir)"
+            )
 
     def memory_mb(self) -> float:
         """Allocated bytes of parameters, moments and per-slot buffers, MiB."""

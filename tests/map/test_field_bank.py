@@ -5,6 +5,7 @@ from __future__ import annotations
 import pytest
 import torch
 
+from ngm_service.core.errors import IncompatibleState
 from ngm_service.map.config import EncodingConfig, MapConfig
 from ngm_service.map.field_bank import PARAM_NAMES, FieldBank
 
@@ -97,3 +98,15 @@ def test_forward_transforms_into_the_field_frame() -> None:
     bank.set_poses(ids, T[None])
     moved = p_W @ T[:3, :3].T + T[:3, 3]
     torch.testing.assert_close(bank.forward(ids, moved), before, atol=1e-4, rtol=1e-4)
+
+
+def test_state_of_other_encoding_settings_is_refused_unchanged() -> None:
+    bank = make_bank()
+    bank.add_fields(torch.rand(3, 3), [0, 1, 2])
+    cfg = MapConfig(encoding=EncodingConfig(levels=3, log2_table_size=8, compile="off"))
+    other = FieldBank(cfg, "cpu")
+    before = {k: v.clone() for k, v in other.params.items()}
+    with pytest.raises(IncompatibleState, match=r"table .*levels"):
+        other.load_state_dict(bank.state_dict())
+    assert all(torch.equal(before[k], other.params[k]) for k in before)
+    assert other.capacity == cfg.initial_capacity
