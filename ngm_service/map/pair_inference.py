@@ -23,12 +23,12 @@ if TYPE_CHECKING:
     from ngm_service.map.field_bank import FieldBank
 
 PAIR_BUCKETS = (2048, 65536)
-"""Pairs per encoding call: small queries pad to the first, large ones use the second."""
+"""Pairs per encoding call: large buckets first, the rest in small ones (``bucket_chunks``)."""
 _MLP_ROW_LENGTHS = (16, 64, 256, 1024, 4096)
 _MLP_ROW_LENGTHS_NP = np.array(_MLP_ROW_LENGTHS)
 _MLP_ROW_OVERHEAD = 32  # points' worth of per-row cost (weight gather, bmm setup)
 _INT32_LIMIT = 2**31
-_SMALL_TAIL_FRACTION = 0.8  # beyond it a padded large bucket beats many small calls
+_SMALL_CALLS_PER_LARGE = 16  # small-bucket calls that cost as much as one large one
 
 
 def mlp_rows(field_sorted: np.ndarray) -> tuple[np.ndarray, np.ndarray, int]:
@@ -42,6 +42,8 @@ def mlp_rows(field_sorted: np.ndarray) -> tuple[np.ndarray, np.ndarray, int]:
         each row; n: the row length (the one of ``_MLP_ROW_LENGTHS`` with least padding plus
         per-row overhead).
     """
+    if not len(field_sorted):
+        return np.empty(0, np.int64), np.empty(0, np.int64), _MLP_ROW_LENGTHS[0]
     # runs of a sorted array (np.unique would sort it again)
     first = np.flatnonzero(np.r_[True, field_sorted[1:] != field_sorted[:-1]])
     uniq, counts = field_sorted[first], np.diff(np.r_[first, len(field_sorted)])
@@ -72,17 +74,17 @@ def _tables_and_base(bank: FieldBank, field: Tensor) -> tuple[Tensor, Tensor]:
 def bucket_chunks(n_pairs: int) -> list[tuple[int, int, int]]:
     """``(start, stop, bucket)`` encoding calls for ``n_pairs`` pairs.
 
-    Full large buckets first; the rest goes in small buckets (a call costs about as much per
-    pair in either, plus ~0.3 ms of fixed cost, so a 15k-pair tail costs 8 small calls
-    instead of a large bucket padded 4x), unless it nearly fills a large bucket.
+    Full large buckets first; the rest goes in small buckets, unless that takes more calls than
+    a padded large bucket costs (measured, 12 levels, 60 fields, 2-core CPU: 1.0 ms per 2,048
+    pairs, 16 ms per 65,536): a coalesced batch of eight 1,000-point queries (~15k pairs)
+    takes 8 small calls instead of a large bucket padded 4x.
     """
     small, large = PAIR_BUCKETS[0], PAIR_BUCKETS[-1]
     chunks, start = [], 0
     while n_pairs - start >= large:
         chunks.append((start, start + large, large))
         start += large
-    rest = n_pairs - start
-    if rest > _SMALL_TAIL_FRACTION * large:
+    if -(-(n_pairs - start) // small) > _SMALL_CALLS_PER_LARGE:
         return [*chunks, (start, n_pairs, large)]
     while start < n_pairs:
         chunks.append((start, min(start + small, n_pairs), small))

@@ -27,10 +27,12 @@ class TransportConfig(BaseModel):
     max_query_points: int = Field(4_000_000, ge=1)
     """Largest SDF query accepted, points."""
     receive_threads: int = Field(2, ge=1, le=16)
-    """Threads that decode and validate requests per endpoint group."""
+    """Threads that decode and validate keyframe requests (SDF: ``sdf_receive_threads``; the
+    other keys have one each)."""
     sdf_receive_threads: int = Field(8, ge=1, le=64)
     """Threads serving SDF requests: each waits for its answer, so this bounds the SDF queries
-    in the engine at once; concurrent ones are evaluated together (engine.query_batch_points)."""
+    in the engine at once; concurrent ones are evaluated together (engine.query_batch_points).
+    Each may hold one decoded request: up to ``max_query_points`` x 12 bytes (48 MB)."""
     channel_size: int = Field(64, ge=1)
     """Bound of every FifoChannel handler."""
     ingest_timeout_s: float = Field(30.0, gt=0)

@@ -90,7 +90,7 @@ def test_save_without_data_dir_raises_not_ready(ready) -> None:
 
 
 def test_full_queue_raises_busy(ready) -> None:
-    ngm = ready(engine={"query_queue_size": 1}, transport={"receive_threads": 6})
+    ngm = ready(engine={"query_queue_size": 1}, transport={"sdf_receive_threads": 6})
     pts = np.random.default_rng(0).uniform(-2, 2, (200_000, 3)).astype(np.float32)
     seen: list[type] = []
 

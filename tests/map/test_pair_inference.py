@@ -54,19 +54,22 @@ def test_pairs_equal_per_field_evaluation(kind: str) -> None:
 def test_several_buckets_and_padding(monkeypatch: pytest.MonkeyPatch) -> None:
     bank = make_bank("permutohedral")
     monkeypatch.setattr(pair_inference, "PAIR_BUCKETS", (64, 256))
-    field, p_W = random_pairs(bank, 1000, seed=3)  # 4 buckets of 256, the last one padded
-    assert pair_inference.bucket_count(1000) == 4
+    monkeypatch.setattr(pair_inference, "_SMALL_CALLS_PER_LARGE", 2)
+    field, p_W = random_pairs(bank, 1000, seed=3)
+    # 3 full large buckets; the tail of 232 needs 4 small calls > 2: one padded large bucket
+    assert pair_inference.bucket_chunks(1000) == [(i, min(i + 256, 1000), 256) for i in
+                                                  range(0, 1000, 256)]  # fmt: skip
     got = bank.infer_pairs(field, p_W)
     torch.testing.assert_close(got, per_field_loop(bank, field, p_W), atol=1e-5, rtol=1e-5)
     few = bank.infer_pairs(field[:10], p_W[:10])  # one padded bucket of 64
     torch.testing.assert_close(few, got[:10], atol=1e-6, rtol=1e-6)
-    # 3 full large buckets, then a short tail in small buckets (the last one padded)
-    assert pair_inference.bucket_chunks(900) == [
-        (0, 256, 256), (256, 512, 256), (512, 768, 256), (768, 832, 64), (832, 896, 64),
-        (896, 900, 64),
+    # a tail of 100 takes 2 small calls (the last one padded)
+    assert pair_inference.bucket_chunks(868) == [
+        (0, 256, 256), (256, 512, 256), (512, 768, 256), (768, 832, 64), (832, 868, 64),
     ]  # fmt: skip
-    tail = bank.infer_pairs(field[:900], p_W[:900])
-    torch.testing.assert_close(tail, got[:900], atol=1e-6, rtol=1e-6)
+    assert pair_inference.bucket_count(868) == 5 and pair_inference.bucket_chunks(0) == []
+    tail = bank.infer_pairs(field[:868], p_W[:868])
+    torch.testing.assert_close(tail, got[:868], atol=1e-6, rtol=1e-6)
 
 
 def test_copied_tables_beyond_int32_offsets(monkeypatch: pytest.MonkeyPatch) -> None:
@@ -104,7 +107,8 @@ def test_compiled_pairs_match_eager(monkeypatch: pytest.MonkeyPatch) -> None:
     eager = make_bank("permutohedral", levels=4)
     compiled = make_bank("permutohedral", compile_mode="on", levels=4)
     compiled.warm_up_pairs(wait=True)
-    field, p_W = random_pairs(eager, 1500, seed=9)
+    field, p_W = random_pairs(eager, 2600, seed=9)  # one large bucket and a small tail
+    assert [b for *_, b in pair_inference.bucket_chunks(2600)] == [2048, 512, 512]
     want = eager.infer_pairs(field, p_W)
     torch.testing.assert_close(compiled.infer_pairs(field, p_W), want, atol=1e-5, rtol=1e-5)
     if not compiled.encoding.compile_active:
