@@ -7,7 +7,6 @@ import threading
 import time
 
 import numpy as np
-import pytest
 
 from ngm_service.core.errors import InvalidInput
 from ngm_service.engine import GetStatus, MappingEngine, QuerySdf
@@ -77,7 +76,8 @@ class _GatedMapper(Mapper):
         return super().sdf(p_W, **kw)
 
 
-def test_waiting_queries_share_one_evaluation_with_identical_answers() -> None:
+def _run_queued(cmds: list[QuerySdf]) -> tuple[_GatedMapper, list]:
+    """Submit ``cmds`` while the engine's first evaluation is held; their results or errors."""
     mapper = _GatedMapper()
     mapper.add_keyframe(_wall_keyframe(0))
     engine = MappingEngine(mapper, EngineConfig(mode="lockstep", query_batch_points=1000))
@@ -85,14 +85,19 @@ def test_waiting_queries_share_one_evaluation_with_identical_answers() -> None:
     try:
         blocker = engine.submit(_sdf(10, 0))
         assert mapper.entered.wait(5.0)
-        cmds = [_sdf(50, 1), _sdf(60, 2, with_color=True), _sdf(5, 3, with_grad=True), _sdf(70, 4)]
         futures = [engine.submit(c) for c in cmds]
         mapper.gate.set()
-        results = [f.result(10.0) for f in futures]
         blocker.result(10.0)
+        outcomes = [f.exception(10.0) or f.result() for f in futures]
     finally:
         mapper.gate.set()
         engine.stop(5.0)
+    return mapper, outcomes
+
+
+def test_waiting_queries_share_one_evaluation_with_identical_answers() -> None:
+    cmds = [_sdf(50, 1), _sdf(60, 2, with_color=True), _sdf(5, 3, with_grad=True), _sdf(70, 4)]
+    mapper, results = _run_queued(cmds)
     assert mapper.sizes == [10, 180, 5]  # the three without gradient in one evaluation
     for cmd, got in zip(cmds, results, strict=True):
         alone = Mapper.sdf(mapper, cmd.p_W, with_grad=cmd.with_grad, with_color=cmd.with_color)
@@ -106,24 +111,9 @@ def test_waiting_queries_share_one_evaluation_with_identical_answers() -> None:
 
 
 def test_a_failing_query_fails_alone() -> None:
-    mapper = _GatedMapper()
-    mapper.add_keyframe(_wall_keyframe(0))
-    engine = MappingEngine(mapper, EngineConfig(mode="lockstep", query_batch_points=1000))
-    engine.start()
-    try:
-        blocker = engine.submit(_sdf(10, 0))
-        assert mapper.entered.wait(5.0)
-        poisoned = _sdf(20, 1)
-        poisoned.p_W[3] = POISON_M
-        cmds = [_sdf(30, 2), poisoned, _sdf(40, 3)]
-        futures = [engine.submit(c) for c in cmds]
-        mapper.gate.set()
-        blocker.result(10.0)
-        assert futures[0].result(10.0).sdf_m.shape == (30,)
-        with pytest.raises(InvalidInput, match="poisoned"):
-            futures[1].result(10.0)
-        assert futures[2].result(10.0).sdf_m.shape == (40,)
-    finally:
-        mapper.gate.set()
-        engine.stop(5.0)
+    poisoned = _sdf(20, 1)
+    poisoned.p_W[3] = POISON_M
+    mapper, outcomes = _run_queued([_sdf(30, 2), poisoned, _sdf(40, 3)])
+    assert outcomes[0].sdf_m.shape == (30,) and outcomes[2].sdf_m.shape == (40,)
+    assert isinstance(outcomes[1], InvalidInput) and "poisoned" in str(outcomes[1])
     assert mapper.sizes == [10, 90, 30, 20, 40]  # the batch failed, then one by one
