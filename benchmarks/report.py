@@ -225,6 +225,7 @@ def section_speed(res: dict[str, list[Record]], img: Path) -> list[str]:
     hdr = ["profile", "device", "fields x rays", "points/step", "step ms", "points/s"]
     hdr += ["fwd+bwd+Adam ms", "step CPU ms", "compiled", "threads"]
     lines += ["Training step (median after warm-up, box room):", "", *table(train, hdr), ""]
+    lines += _speed_sdf(profiles)
     ingest = [
         [name, *(i.get(k) for k in _INGEST_COLS)]
         for name, p in profiles.items()
@@ -235,6 +236,21 @@ def section_speed(res: dict[str, list[Record]], img: Path) -> list[str]:
     lines += ["Keyframe ingest, `Mapper.add_keyframe`, 640x480:", "", *table(ingest, hdr), ""]
     lines += _speed_graph_and_memory(r, profiles, img)
     return [*lines, *provenance([r])]
+
+
+def _speed_sdf(profiles: Record) -> list[str]:
+    rows = [
+        [name, sdf.get("fields"), row.get("points"), row.get("median_ms"), rate, compiled]
+        for name, p in profiles.items()
+        for sdf in [part(p, "sdf")]
+        for row in sdf.get("sizes") or []
+        for rate, compiled in [(round_rate(row.get("points_per_s")), sdf.get("compile_active"))]
+    ]
+    if not rows:
+        return []
+    hdr = ["profile", "fields", "points", "median ms", "points/s", "compiled"]
+    title = "Blended SDF without gradient (`Mapper.sdf`, uniform points among random fields):"
+    return [title, "", *table(rows, hdr), ""]
 
 
 def _speed_graph_and_memory(r: Record, profiles: Record, img: Path) -> list[str]:

@@ -1,9 +1,11 @@
-"""``ngm-bench speed``: training throughput, keyframe ingest, graph-update apply time, memory.
+"""``ngm-bench speed``: training and SDF throughput, keyframe ingest, graph-update apply time,
+memory.
 
 Per profile (``--profiles cpu,paper``):
 
 * training: median ``Trainer.step`` time and points/s after warm-up (the machinery of
   ``ngm_service.training.bench_step``: analytic box room, compiled path ready before timing);
+* SDF: blended queries without gradient, ``Mapper.sdf`` among 60 fields (``bench.sdf_speed``);
 * ingest: ``Mapper.add_keyframe`` of 640x480 box-room keyframes (the first one creates most
   fields and is reported apart; the median is over the others);
 * memory: bytes per field slot (parameters + Adam moments + per-slot buffers, from
@@ -30,6 +32,8 @@ from typing import Any
 
 import numpy as np
 
+from ngm_service.bench.sdf_speed import sdf_speed
+
 DEFAULT_FIELDS = "100,1000,10000"
 
 
@@ -40,6 +44,8 @@ def add_speed_parser(sub: Any) -> None:
     p.add_argument("--config", type=Path, default=None, help="extra settings YAML (all profiles)")
     p.add_argument("--steps", type=int, default=15, help="timed training steps per profile")
     p.add_argument("--warmup", type=int, default=3, help="untimed training steps first")
+    p.add_argument("--sdf-fields", type=int, default=60, help="fields of the SDF bench")
+    p.add_argument("--sdf-sizes", default="1000,100000,1000000", help="SDF query sizes, points")
     p.add_argument("--ingest-keyframes", type=int, default=8, help="640x480 keyframes added")
     p.add_argument("--fields", default=DEFAULT_FIELDS, help="field counts of the update bench")
     p.add_argument("--graph-keyframes", type=int, default=200, help="keyframes of that bench")
@@ -256,9 +262,17 @@ def run_speed(args: argparse.Namespace) -> dict[str, Any]:
         _log(f"{name}: training on {device}")
         train = training_speed(settings, device, args.steps, args.warmup)
         _log(f"{name}: step {train['step_ms']:.0f} ms, {train['points_per_s']:.0f} points/s")
+        sdf = sdf_speed(
+            settings, device, args.sdf_fields, tuple(_ints(args.sdf_sizes, "--sdf-sizes"))
+        )
+        _log(
+            f"{name}: SDF "
+            + ", ".join(f"{r['points']}: {r['points_per_s']:.0f}/s" for r in sdf["sizes"])
+        )
         per_profile[name] = {
             "device": str(device),
             "training": train,
+            "sdf": sdf,
             "ingest_640x480": ingest_speed(settings, device, args.ingest_keyframes),
             "memory_per_field": memory_per_field(settings, device),
         }

@@ -64,6 +64,8 @@ def _speed_record() -> dict:
     profile = {
         "device": "cpu",
         "training": training,
+        "sdf": {"fields": 60, "compile_active": True}
+        | {"sizes": [{"points": 1000000, "median_ms": 1620.0, "points_per_s": 617284.0}]},
         "ingest_640x480": {"keyframes": 8, "first_ms": 900.0, "first_fields_added": 16}
         | {"median_ms": 280.0, "median_cpu_ms": 250.0, "max_ms": 400.0, "fields": 30},
         "memory_per_field": {"params_kib": 516.6, "moments_kib": 1033.3, "slot_kib": 1550.2}
@@ -193,6 +195,7 @@ def test_full_report_has_tables_provenance_and_plots(tmp_path: Path) -> None:
     # speed: training, ingest, graph update, memory per field and per m²
     assert "| cpu | cpu | 8 x 512 | 98304 | 250 | 393216 | 200 | 400 | yes | 2 |" in text
     assert "| cpu | 900 | 16 | 280 | 250 | 400 |" in text
+    assert "| cpu | 60 | 1000000 | 1620 | 617284 | yes |" in text
     assert "| 10000 | 200 | 10000 | 27 | 13.5 | 54 |" in text
     assert "| cpu | 516.6 | 1033.3 | 1550.2 |" in text
     assert "| replica:office0 | 55 | 101.2 | 0.544 | 0.823 |" in text

@@ -38,13 +38,19 @@ def test_speed_record_structure_and_results_file(tmp_path, tiny, capsys):
     )
     argv = ["speed", "--profiles", "cpu", "--config", str(tiny), "--steps", "2", "--warmup", "1"]
     argv += ["--ingest-keyframes", "2", "--fields", "10,3000", "--graph-keyframes", "20"]
-    argv += ["--updates", "5", "--json", "--results-dir", str(results)]
+    argv += ["--updates", "5", "--sdf-fields", "4", "--sdf-sizes", "10,2000"]
+    argv += ["--json", "--results-dir", str(results)]
     rec = _run(argv, capsys)
     assert rec["bench"] == "speed" and rec["device"] == "cpu"
     cpu = rec["profiles"]["cpu"]
     train = cpu["training"]
     assert train["points"] == 2 * 32 * 24 and train["step_ms"] > 0
     assert train["points_per_s"] == pytest.approx(train["points"] / train["step_ms"] * 1e3)
+    sdf = cpu["sdf"]
+    assert sdf["fields"] == 4 and [r["points"] for r in sdf["sizes"]] == [10, 2000]
+    for row in sdf["sizes"]:
+        assert row["points_per_s"] == pytest.approx(row["points"] / row["median_ms"] * 1e3)
+        assert 0.0 < row["observed_fraction"] < 1.0  # 4 fields of r = 1 m in a 6 x 5 x 2.5 m box
     ingest = cpu["ingest_640x480"]
     assert ingest["keyframes"] == 2 and ingest["first_fields_added"] > 0
     assert ingest["fields"] >= ingest["first_fields_added"] and ingest["median_ms"] > 0

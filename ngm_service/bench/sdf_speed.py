@@ -1,0 +1,71 @@
+"""Blended SDF throughput without gradient, for ``ngm-bench speed``.
+
+``Mapper.sdf`` at uniform random points in a 6 x 5 x 2.5 m box holding ``fields`` fields at
+random centres (about nine in ten points fall inside a field, each blended from up to two), after
+``Mapper.warm_up_queries(wait=True)``: the compiled query kernels are ready, as in a service
+that has been up for a minute. The fields are untrained: inference costs the same for any
+parameter values.
+"""
+
+from __future__ import annotations
+
+import statistics
+import time
+from typing import Any
+
+import numpy as np
+
+DEFAULT_SIZES = (1000, 100_000, 1_000_000)
+_BOX_M = (6.0, 5.0, 2.5)
+
+
+def sdf_speed(
+    settings: Any, device: Any, fields: int = 60, sizes: tuple[int, ...] = DEFAULT_SIZES
+) -> dict[str, Any]:
+    """Median wall time and points/s of ``Mapper.sdf`` per query size.
+
+    Args:
+        settings: The profile's settings.
+        device: Torch device.
+        fields: Fields in the map.
+        sizes: Points per query (7 timed queries each, 3 from 1M points on).
+
+    Returns:
+        ``{"fields", "warmup_s", "compile_active", "sizes": [{"points", "median_ms",
+        "points_per_s", "observed_fraction"}, ...]}``.
+    """
+    import torch
+
+    from ngm_service.engine.mapper import Mapper
+
+    if fields < 1 or not sizes or min(sizes) < 1:
+        raise ValueError(f"fields and sizes must be positive, got {fields}, {sizes}")
+    mapper = Mapper.from_settings(settings, device)
+    rng = np.random.default_rng(0)
+    centres = rng.uniform((0.0, 0.0, 0.0), _BOX_M, (fields, 3)).astype(np.float32)
+    mapper.bank.add_fields(torch.from_numpy(centres), torch.zeros(fields, dtype=torch.long))
+    warmup_s = mapper.warm_up_queries(wait=True)
+    rows = []
+    for n in sizes:
+        pts = rng.uniform((0.0, 0.0, 0.0), _BOX_M, (n, 3)).astype(np.float32)
+        out = mapper.sdf(pts)  # untimed: first-use allocations
+        ms = []
+        for _ in range(7 if n < 1_000_000 else 3):
+            t0 = time.perf_counter()
+            mapper.sdf(pts)
+            ms.append(1e3 * (time.perf_counter() - t0))
+        median = statistics.median(ms)
+        rows.append(
+            {
+                "points": n,
+                "median_ms": median,
+                "points_per_s": n / (median / 1e3),
+                "observed_fraction": float(np.mean(out.observed)),
+            }
+        )
+    return {
+        "fields": fields,
+        "warmup_s": warmup_s,
+        "compile_active": bool(mapper.bank.encoding.compile_active),
+        "sizes": rows,
+    }
