@@ -11,7 +11,6 @@ GIL.
 from __future__ import annotations
 
 import functools
-import logging
 import threading
 from abc import ABC, abstractmethod
 from concurrent.futures import ThreadPoolExecutor
@@ -19,13 +18,9 @@ from concurrent.futures import ThreadPoolExecutor
 import torch
 from torch import Tensor
 
-from ngm_service.core.thread_priority import lower_thread_priority
+from ngm_service.core.compiled import CompiledOrEager
 from ngm_service.map.config import EncodingConfig
 
-logger = logging.getLogger(__name__)
-
-COMPILE_NICENESS = 15
-"""Niceness of background compile threads (Linux): below queries and training."""
 _POOL: ThreadPoolExecutor | None = None
 _POOL_LOCK = threading.Lock()
 
@@ -82,124 +77,6 @@ def gather_threaded(
         return (g * w).sum(dim=2)
 
     return torch.stack(_per_channel(gather, channels, threaded), dim=2)
-
-
-class CompiledOrEager:
-    """``torch.compile(fn)`` with a permanent, logged fallback to ``fn`` on any failure.
-
-    Shapes are static, so every new input shape costs a cold compile (seconds to a minute on a
-    busy CPU). Only the first ``max_shapes`` distinct shapes are compiled (the training batch, a
-    few fixed query chunk sizes); other shapes run eager. With ``background``, a new shape is
-    compiled in a daemon thread on copies of its first inputs while calls keep running eager,
-    so nothing ever stalls on a compile; the compiled kernel takes over once it is ready.
-
-    Args:
-        fn: The eager function (tensor arguments only).
-        enabled: False runs eager from the start.
-        max_shapes: Distinct input signatures (shape, stride, dtype, device) that may compile.
-        background: Compile off the calling thread.
-        dynamic_first_dim: The first argument's leading size is symbolic (one kernel for every
-            size, e.g. the whole bank's table, which grows by doubling).
-        eager: What runs instead of the compiled kernel (default ``fn``; an equivalent that
-            is faster without compile).
-    """
-
-    def __init__(
-        self,
-        fn,
-        enabled: bool,
-        max_shapes: int = 4,
-        background: bool = True,
-        dynamic_first_dim: bool = False,
-        eager=None,
-    ):
-        self.fn = fn
-        self.eager = eager or fn
-        self.active = enabled
-        self.dynamic_first_dim = dynamic_first_dim
-        self.max_shapes = max_shapes
-        self.background = background
-        self._ready: dict[tuple, bool] = {}  # signature -> compiled and usable
-        self._compiled = None
-        self._lock = threading.Lock()
-        self._threads: list[threading.Thread] = []
-
-    @property
-    def name(self) -> str:
-        return getattr(self.fn, "__name__", None) or getattr(self.fn, "func", self.fn).__name__
-
-    def _fail(self, exc: Exception) -> None:
-        logger.warning("torch.compile of %s failed, using eager: %s", self.name, exc)
-        self.active = False
-
-    def _compile(self, key: tuple, args: tuple) -> None:
-        if self.background:  # a compile takes seconds of CPU: after queries and training
-            lower_thread_priority(COMPILE_NICENESS)
-        try:
-            with self._lock:
-                if self._compiled is None:
-                    self._compiled = torch.compile(self.fn, dynamic=False)
-            with torch.no_grad():
-                self._compiled(*self._mark(args))
-            self._ready[key] = True
-        except Exception as exc:  # compile problems must never break the service
-            self._fail(exc)
-
-    def _mark(self, args: tuple) -> tuple:
-        if self.dynamic_first_dim:
-            torch._dynamo.mark_dynamic(args[0], 0)
-        return args
-
-    def wait(self, timeout_s: float | None = None) -> None:
-        """Block until the background compiles started so far have finished."""
-        for t in list(self._threads):
-            t.join(timeout_s)
-
-    def _key(self, args: tuple) -> tuple:
-        key = tuple((tuple(a.shape), a.stride(), a.dtype, a.device) for a in args)
-        if self.dynamic_first_dim:
-            key = ((None, *key[0][0][1:]), *key[0][1:]), *key[1:]
-        return key
-
-    def prepare(self, *args) -> bool:
-        """Start compiling for the signature of ``args`` without running anything else.
-
-        Returns:
-            Whether the signature is compiled or compiling (false: eager only).
-        """
-        if not self.active:
-            return False
-        key = self._key(args)
-        if key in self._ready:
-            return True
-        if len(self._ready) >= self.max_shapes:
-            return False
-        self._ready[key] = False
-        if self.background:
-            copies = tuple(a.detach().clone() for a in args)
-            name = f"ngm-compile-{self.name}"
-            t = threading.Thread(target=self._compile, args=(key, copies), daemon=True, name=name)
-            self._threads.append(t)
-            t.start()
-        else:
-            self._compile(key, args)
-        return True
-
-    def __call__(self, *args, allow_new: bool = True):
-        """Run compiled where ready; ``allow_new=False`` never starts a new compile."""
-        if not self.active:
-            return self.eager(*args)
-        key = self._key(args)
-        if key not in self._ready and not (allow_new and self.prepare(*args)):
-            return self.eager(*args)
-        if not self._ready[key] or not self.active:
-            return self.eager(*args)
-        try:
-            with torch.no_grad():
-                return self._compiled(*self._mark(args))
-        except Exception as exc:  # e.g. a recompile that fails later
-            self._fail(exc)
-            return self.eager(*args)
 
 
 class GatherSoA(torch.autograd.Function):

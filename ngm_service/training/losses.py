@@ -8,10 +8,13 @@ masks so that shapes never depend on the data.
 
 from __future__ import annotations
 
+import functools
+
 import torch
 from torch import Tensor
 from torch.nn.functional import huber_loss
 
+from ngm_service.core.compiled import CompiledOrEager
 from ngm_service.rendering.volume import composite, render_weights
 from ngm_service.training.config import TrainingConfig
 from ngm_service.training.sampling import RayBatch
@@ -111,3 +114,21 @@ def loss_vector(
     l_tsdf = _masked_mean((sdf_m - ahead).square(), tsdf_mask)
     parts = [wt * x for wt, x in zip(weights, (l_color, l_depth, l_fs, l_tsdf), strict=True)]
     return torch.stack([*parts, parts[0] + parts[1] + parts[2] + parts[3]])
+
+
+def compiled_loss_vector(
+    constants: dict, enabled: bool, background: bool = True
+) -> CompiledOrEager:
+    """:func:`loss_vector` through ``torch.compile``, forward and backward, for one batch shape.
+
+    Eager, the losses and the volume rendering are ~40 small kernels over ``[B, R, S]`` tensors
+    (forward and backward ~14 ms of a ~100 ms step on 2 CPU cores); compiled, a few fused ones
+    (~8 ms). Call it as ``fn(out, *batch_tensors(batch))``; other shapes run eager.
+
+    Args:
+        constants: :func:`loss_constants`.
+        enabled: False always runs eager.
+        background: Compile on copies in a daemon thread while steps run eager.
+    """
+    fn = functools.partial(loss_vector, **constants)
+    return CompiledOrEager(fn, enabled, max_shapes=1, background=background, grad=True)

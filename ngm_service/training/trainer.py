@@ -15,8 +15,13 @@ from ngm_service.core.types import Intrinsics, StepReport
 from ngm_service.map.config import MapConfig
 from ngm_service.map.field_bank import FieldBank
 from ngm_service.training.config import TrainingConfig
-from ngm_service.training.loss_compile import CompiledLossVector
-from ngm_service.training.losses import LOSS_ORDER, batch_tensors, loss_constants, tsdf_losses
+from ngm_service.training.losses import (
+    LOSS_ORDER,
+    batch_tensors,
+    compiled_loss_vector,
+    loss_constants,
+    tsdf_losses,
+)
 from ngm_service.training.optim import MaskedAdam, leaf_params
 from ngm_service.training.sampling import (
     RayBatch,
@@ -59,7 +64,7 @@ class Trainer:
         self.steps = 0
         self.last_batch: RayBatch | None = None
         enc = bank.cfg.encoding
-        self._losses = CompiledLossVector(
+        self._losses = compiled_loss_vector(
             loss_constants(cfg, bank.truncation_m, map_cfg.geometry_factor),
             enabled=enc.compile != "off",
             background=enc.compile_background,
@@ -133,7 +138,7 @@ class Trainer:
         B, R, S = batch.l_s.shape
         leaves = leaf_params(self.bank, batch.field_ids)
         out = self.bank.forward(batch.field_ids, batch.p_W, leaves).reshape(B, R, S, 4)
-        losses = self._losses(out, batch_tensors(batch))  # [5] in LOSS_NAMES order
+        losses = self._losses(out, *batch_tensors(batch))  # [5] in LOSS_NAMES order
         losses[-1].backward()
         rows = torch.nonzero(batch.field_valid, as_tuple=True)[0]
         with (guard or nullcontext)():

@@ -8,8 +8,12 @@ import torch
 from ngm_service.map.config import EncodingConfig, MapConfig
 from ngm_service.training.bench_step import box_room_keyframes, build_map
 from ngm_service.training.config import TrainingConfig
-from ngm_service.training.loss_compile import CompiledLossVector
-from ngm_service.training.losses import batch_tensors, loss_constants, loss_vector
+from ngm_service.training.losses import (
+    batch_tensors,
+    compiled_loss_vector,
+    loss_constants,
+    loss_vector,
+)
 from ngm_service.training.trainer import Trainer
 
 
@@ -36,8 +40,8 @@ def _value_and_grad(fn, out, tensors):
 def test_compiled_losses_equal_eager() -> None:
     out, batch, kw = _batch_and_output()
     tensors = batch_tensors(batch)
-    compiled = CompiledLossVector(kw, enabled=True, background=False)
-    got = _value_and_grad(compiled, out, tensors)
+    compiled = compiled_loss_vector(kw, enabled=True, background=False)
+    got = _value_and_grad(lambda o, t: compiled(o, *t), out, tensors)
     if not compiled.active:
         pytest.skip("torch.compile is unavailable here; the eager fallback was used")
     want = _value_and_grad(lambda o, t: loss_vector(o, *t, **kw), out, tensors)
@@ -48,6 +52,6 @@ def test_compiled_losses_equal_eager() -> None:
 def test_disabled_runs_eager() -> None:
     out, batch, kw = _batch_and_output()
     tensors = batch_tensors(batch)
-    off = CompiledLossVector(kw, enabled=False)
-    torch.testing.assert_close(off(out, tensors), loss_vector(out, *tensors, **kw))
-    assert torch.isfinite(off(out, tensors)).all()
+    off = compiled_loss_vector(kw, enabled=False)
+    torch.testing.assert_close(off(out, *tensors), loss_vector(out, *tensors, **kw))
+    assert torch.isfinite(off(out, *tensors)).all()
