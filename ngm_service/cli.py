@@ -123,10 +123,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             return app.demo(args, _settings(args))
         if args.command == "status":
             return app.status(args)
-    except SettingsError as exc:
-        print(f"ngm-service: {exc}", file=sys.stderr)
-        return 2
-    except IncompatibleState as exc:  # e.g. a data dir written with other encoding settings
+    except (SettingsError, IncompatibleState) as exc:  # bad settings, or a data dir of others
         print(f"ngm-service: {exc}", file=sys.stderr)
         return 2
     return 2

@@ -98,26 +98,26 @@ def split_result(whole: SdfResult, cmds: list[QuerySdf]) -> list[SdfResult]:
 
 def concatenated_points(cmds: list[QuerySdf]) -> np.ndarray:
     """float32 ``[sum N, 3]`` points of the batch, in command order."""
-    return np.concatenate([np.asarray(c.p_W, np.float32).reshape(-1, 3) for c in cmds])
+    return np.concatenate([c.p_W for c in cmds], dtype=np.float32)  # [N, 3] by point_count
 
 
-def answer_batch(mapper: Any, cmds: list[Command], run_one: Callable[[Command], None]) -> None:
-    """Resolve the futures of started SDF queries from one ``mapper.sdf`` at all their points.
+def answer_batch(mapper: Any, cmds: list[QuerySdf], run_one: Callable[[QuerySdf], None]) -> None:
+    """Resolve the futures of started SDF queries (a batch of :func:`take_batch`) from one
+    ``mapper.sdf`` at all their points.
 
     If the evaluation fails (or answers the wrong number of points), ``run_one`` answers each
     query on its own, so that an error reaches only the query that caused it.
     """
-    sdf_cmds = [c for c in cmds if isinstance(c, QuerySdf)]
     try:
-        pts = concatenated_points(sdf_cmds)
-        whole = mapper.sdf(pts, with_color=any(c.with_color for c in sdf_cmds))
+        pts = concatenated_points(cmds)
+        whole = mapper.sdf(pts, with_color=any(c.with_color for c in cmds))
         if whole.sdf_m.shape[0] != pts.shape[0]:
             raise RuntimeError(f"{whole.sdf_m.shape[0]} answers for {pts.shape[0]} points")
-        results = split_result(whole, sdf_cmds)
+        results = split_result(whole, cmds)
     except Exception as exc:  # find the culprit
         logger.debug("batched SDF evaluation failed (%s); answering one by one", exc)
-        for c in sdf_cmds:
+        for c in cmds:
             run_one(c)
         return
-    for c, result in zip(sdf_cmds, results, strict=True):
+    for c, result in zip(cmds, results, strict=True):
         c.future.set_result(result)

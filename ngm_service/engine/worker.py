@@ -21,13 +21,14 @@ those batches; otherwise ``mesh`` is one unit and its duration is the bound.
 
 from __future__ import annotations
 
+import functools
 import logging
 import queue
 import threading
 import time
 from collections import deque
-from collections.abc import Callable
-from contextlib import nullcontext
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager, nullcontext
 from dataclasses import dataclass
 from typing import Any
 
@@ -181,12 +182,8 @@ class Worker:
     def execute_fast(self, cmd: Command) -> None:
         """Run an SDF or status query and resolve its future (the caller holds the map
         lock when queries run on another thread)."""
-        self._queries_running += 1  # no new training step starts meanwhile (see below)
-        try:
+        with self._serving_query():
             self._execute(cmd, self._run_fast)
-        finally:
-            self._queries_running -= 1
-            self.note_query()
 
     def execute_batch(self, cmds: list[Command]) -> None:
         """Answer SDF queries (without gradient) by one evaluation at their concatenated points
@@ -195,16 +192,24 @@ class Worker:
         if len(cmds) == 1:
             self.execute_fast(cmds[0])
             return
-        self._queries_running += 1
+        with self._serving_query():
+            try:
+                live = [c for c in cmds if self._start(c)]
+                if live:
+                    run_one = functools.partial(self._execute_started, run=self._run_fast)
+                    answer_batch(self.mapper, live, run_one)
+                    self.version = self.mapper.map_version
+            finally:
+                for c in cmds:  # a bug must not leave a client waiting for ever
+                    if c.future.running():
+                        c.future.set_exception(RuntimeError("query batch failed"))
+
+    @contextmanager
+    def _serving_query(self) -> Iterator[None]:
+        self._queries_running += 1  # no new training step starts meanwhile (see below)
         try:
-            live = [c for c in cmds if self._start(c)]
-            if live:
-                answer_batch(self.mapper, live, lambda c: self._execute_started(c, self._run_fast))
-                self.version = self.mapper.map_version
+            yield
         finally:
-            for c in cmds:  # a bug must not leave a client waiting for ever
-                if c.future.running():
-                    c.future.set_exception(RuntimeError("query batch failed"))
             self._queries_running -= 1
             self.note_query()
 
