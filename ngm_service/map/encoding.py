@@ -145,10 +145,11 @@ class Encoding(ABC):
         self._stride = self.levels * self.table_size  # between the channels of one field
         self.field_stride = self.features * self._stride
         """Entries of one field's ``[C, L, T]`` tables in a flat batch of tables."""
-        # Index maths and gather compiled as one function: the gather reads the vertex rows
-        # and weights from registers instead of memory. Training keeps them for the backward
-        # scatter; inference never writes them. The table's length is symbolic (the whole
-        # bank's tables, which grow by doubling, or a training batch's rows).
+        # Index maths and gather compiled as one function (one kernel, no eager round trip of
+        # the vertex rows and weights). Training keeps them for the backward scatter;
+        # inference gathers from the unstacked per-vertex lists and never returns them. The
+        # table's length is symbolic (the whole bank's tables, which grow by doubling, or a
+        # training batch's rows).
         kw = {"background": bg, "dynamic_first_dim": True}
         self._train_fn = CompiledOrEager(
             functools.partial(self._encode, gather_sum, True),

@@ -57,9 +57,10 @@ class PermutohedralEncoding(Encoding):
         sh = self._shift_per_point(shift)  # [B, L, 3, 1 or N]
         c = [(u_t[:, None, i, :] + sh[:, :, i]) * sf[None, :, i, None] for i in range(3)]
         # Every quantity is a list of [B, L, N] tensors (one per lattice coordinate), never a
-        # stacked [B, L, 4, N] one: inductor then fuses the whole function into one loop that
-        # keeps the intermediates in registers (a stack materialises them in memory, 2-3x
-        # slower). Elevation onto the hyperplane in the reference's accumulation order.
+        # stacked [B, L, 4, N] one: inductor fuses the lists into far fewer passes over memory
+        # (compiled 50 -> 33 ms per 98k-point batch; it still keeps some [B, L, N]
+        # intermediates in buffers). Elevation onto the hyperplane in the reference's
+        # accumulation order.
         s21 = c[2] + c[1]
         e = [s21 + c[0], s21 - c[0], c[2] - 2 * c[1], -3 * c[2]]
         rem0 = [self._nearest_rem0(x) for x in e]

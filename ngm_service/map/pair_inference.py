@@ -13,6 +13,7 @@ that the compiled index maths sees two shapes however many points a query has.
 
 from __future__ import annotations
 
+from collections.abc import Iterator
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -92,13 +93,11 @@ def bucket_chunks(n_pairs: int) -> list[tuple[int, int, int]]:
     return chunks
 
 
-def encode_pairs(
-    bank: FieldBank, field: Tensor, p_W: Tensor, allow_new: bool, prepare_only: bool = False
-) -> Tensor | None:
-    """``[L * C, P]`` features of pairs (any order), bucket by bucket.
-
-    ``prepare_only`` starts the compiles of the buckets' shapes and returns None instead.
-    """
+def _bucket_args(
+    bank: FieldBank, field: Tensor, p_W: Tensor
+) -> Iterator[tuple[int, tuple[Tensor, Tensor, Tensor], Tensor]]:
+    """Per encoding call: the count of real pairs, ``(u, table, shift)`` and ``base`` as
+    :meth:`Encoding.encode` takes them (the last bucket padded)."""
     table, base = _tables_and_base(bank, field)
     T = bank.T_W_F.index_select(0, field)  # [P, 4, 4]
     # u = R^T (p - t) / (2 r) + 1/2, built as [3, P] rows so the index maths reads
@@ -106,7 +105,6 @@ def encode_pairs(
     u3 = torch.einsum("pji,pj->ip", T[:, :3, :3], p_W - T[:, :3, 3])
     u3 = u3 * (0.5 / bank.radius_m) + 0.5
     shift = bank.shift.index_select(0, field).permute(1, 2, 0)  # [L, 3, P]
-    parts = []
     for start, stop, size in bucket_chunks(field.shape[0]):
         pad = size - (stop - start)
         u_b, sh_b, base_b = u3[:, start:stop], shift[..., start:stop], base[start:stop]
@@ -115,13 +113,15 @@ def encode_pairs(
             sh_b = torch.cat([sh_b, sh_b[..., -1:].expand(*sh_b.shape[:2], pad)], dim=2)
             base_b = torch.cat([base_b, base_b[-1:].expand(pad)])
         args = (u_b.contiguous()[None].transpose(1, 2), table, sh_b.contiguous()[None])
-        if prepare_only:
-            bank.encoding.prepare_inference(*args, base=base_b[None])
-            continue
-        feat = bank.encoding.encode(*args, allow_new, base=base_b[None])
-        parts.append(feat[0, :, : stop - start])
-    if prepare_only:
-        return None
+        yield stop - start, args, base_b[None]
+
+
+def encode_pairs(bank: FieldBank, field: Tensor, p_W: Tensor, allow_new: bool) -> Tensor:
+    """``[L * C, P]`` features of pairs (any order), bucket by bucket."""
+    parts = [
+        bank.encoding.encode(*args, allow_new, base=base)[0, :, :n]
+        for n, args, base in _bucket_args(bank, field, p_W)
+    ]
     return parts[0] if len(parts) == 1 else torch.cat(parts, dim=1)
 
 
@@ -159,7 +159,6 @@ def infer_pairs(bank: FieldBank, field: Tensor, p_W: Tensor, *, allow_new: bool 
     order = torch.argsort(field, stable=True)
     field_s = field[order]
     feat = encode_pairs(bank, field_s, p_W[order], allow_new)
-    assert feat is not None
     out = torch.empty((field.shape[0], 4), device=p_W.device)
     out[order] = mlp_pairs(bank, field_s, feat)
     return out
@@ -177,7 +176,8 @@ def warm_up_pairs(bank: FieldBank, wait: bool) -> None:
         field = torch.full((size,), fid, dtype=torch.long, device=bank.device)
         p_W = bank.T_W_F[fid, :3, 3].expand(size, 3).contiguous()
         with torch.no_grad():
-            encode_pairs(bank, field, p_W, allow_new=True, prepare_only=True)
+            for _, args, base in _bucket_args(bank, field, p_W):
+                bank.encoding.prepare_inference(*args, base=base)
     if wait:
         bank.encoding.wait_compiled()
 
