@@ -73,14 +73,11 @@ def _plan(args: argparse.Namespace):
 
 def main() -> None:
     """Run one map and print a JSON line per checkpoint."""
-    import trimesh
-
-    from ngm_service.bench.quality import dataset_keyframe
+    from ngm_service.bench.quality import dataset_keyframe, evaluate_on_dataset
     from ngm_service.config import load_settings
     from ngm_service.core.types import GraphUpdate
     from ngm_service.demo import demo_settings, drift_at_closure, timeline_for
     from ngm_service.engine.mapper import Mapper
-    from ngm_service.eval import evaluate_mesh
     from ngm_service.training.allocator import tune_glibc_malloc
 
     args = _parser().parse_args()
@@ -101,14 +98,7 @@ def main() -> None:
     def score(tag: str) -> None:
         mapper.warm_up_queries(wait=True)
         mesh = mapper.mesh(plan.voxel_size_m)
-        pred = trimesh.Trimesh(mesh.vertices_W, mesh.faces, process=False)
-        m = evaluate_mesh(
-            pred,
-            dataset.gt_mesh_path,
-            trajectory_W_C=dataset.poses_W_C,
-            intrinsics=dataset.intrinsics,
-            samples=plan.eval_samples,
-        )
+        m = evaluate_on_dataset(mesh.vertices_W, mesh.faces, dataset, samples=plan.eval_samples)
         st = mapper.status()
         steps = np.array([touched[i] for i in range(st.fields)] or [0])
         row = {

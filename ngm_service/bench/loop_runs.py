@@ -12,7 +12,7 @@ from typing import Any
 
 import numpy as np
 
-from ngm_service.bench.quality import _Progress, dataset_keyframe
+from ngm_service.bench.quality import _Progress, dataset_keyframe, evaluate_on_dataset
 
 RECOVER_FRACTION = 0.95
 """The ablation has recovered once its F1 reaches this share of its GT-pose F1."""
@@ -131,21 +131,9 @@ class Evaluator:
 
     def f1(self, vertices_W: np.ndarray, faces: np.ndarray, keyframe_id: int) -> float:
         """F1 (5 cm) of a world-frame mesh; culled by the GT frames up to ``keyframe_id``."""
-        import trimesh
-
-        from ngm_service.eval import evaluate_mesh
-
-        if len(faces) == 0:
-            return 0.0
         t0 = time.perf_counter()
-        metrics = evaluate_mesh(
-            trimesh.Trimesh(np.asarray(vertices_W), np.asarray(faces), process=False),
-            self.ds.gt_mesh_path,
-            trajectory_W_C=np.asarray(self.ds.poses_W_C, np.float64)[: keyframe_id + 1],
-            intrinsics=self.ds.intrinsics,
-            samples=self.samples,
-            seed=self.seed,
-        )
+        frames = np.arange(keyframe_id + 1)
+        metrics = evaluate_on_dataset(vertices_W, faces, self.ds, frames, self.samples, self.seed)
         self.last_eval_s = time.perf_counter() - t0
         self.eval_s += self.last_eval_s
         return float(metrics["f1_5cm"])

@@ -146,13 +146,21 @@ def _model_mb(bank: Any) -> float:
     return float(int(bank.alive.sum()) * per_field / 2**20)
 
 
-def _evaluate(mesh: Any, ds: Any, frames_used: np.ndarray, samples: int, seed: int) -> dict:
+def evaluate_on_dataset(
+    vertices_W: np.ndarray,
+    faces: np.ndarray,
+    ds: Any,
+    frames_used: np.ndarray | None = None,
+    samples: int = 200_000,
+    seed: int = 0,
+) -> dict:
+    """The paper's metrics of a world-frame mesh against the dataset's GT mesh, culled by the
+    GT poses of ``frames_used`` (None: every frame); an empty mesh scores F1 0."""
     import trimesh
 
     from ngm_service.eval import evaluate_mesh
 
-    pred = trimesh.Trimesh(mesh.vertices_W, mesh.faces, process=False)
-    if len(pred.faces) == 0:
+    if len(faces) == 0:
         return {
             "f1_5cm": 0.0,
             "acc_ratio_5cm": 0.0,
@@ -160,11 +168,12 @@ def _evaluate(mesh: Any, ds: Any, frames_used: np.ndarray, samples: int, seed: i
             "acc_cm": float("nan"),
             "comp_cm": float("inf"),
         }
-    poses = np.asarray(ds.poses_W_C, np.float64)[frames_used]
+    poses = np.asarray(ds.poses_W_C, np.float64)
+    pred = trimesh.Trimesh(np.asarray(vertices_W), np.asarray(faces), process=False)
     return evaluate_mesh(
         pred,
         ds.gt_mesh_path,
-        trajectory_W_C=poses,
+        trajectory_W_C=poses if frames_used is None else poses[frames_used],
         intrinsics=ds.intrinsics,
         samples=samples,
         seed=seed,
@@ -237,7 +246,9 @@ def run_quality(args: argparse.Namespace) -> dict[str, Any]:
     log(f"mesh: {len(mesh.vertices_W)} vertices, {len(mesh.faces)} faces in {mesh.extract_s:.1f} s")
     frames_used = np.arange(run.last_frame + 1)
     t_eval = time.perf_counter()
-    metrics = _evaluate(mesh, ds, frames_used, args.samples, args.seed)
+    metrics = evaluate_on_dataset(
+        mesh.vertices_W, mesh.faces, ds, frames_used, args.samples, args.seed
+    )
     st = mapper.status()
     record: dict[str, Any] = {
         "scene": args.scene,
