@@ -27,6 +27,7 @@ from ngm_service.core.types import (
     SdfResult,
     StepReport,
 )
+from ngm_service.map import cpu_kernels
 from ngm_service.map.anchoring import Anchors
 from ngm_service.map.config import MapConfig
 from ngm_service.map.field_bank import FieldBank
@@ -112,7 +113,7 @@ class Mapper:
             self.store.close()  # its spill files, if any
         self.store = build_keyframe_store(self.storage_cfg, device="cpu")
         self.trainer = Trainer(self.bank, self.map_cfg, self.training_cfg, self.device)
-        self.index = FieldIndex(self.bank)
+        self.index = FieldIndex(self.bank, kernels=self.query_cfg.cpu_kernels)
         self.mesh_cache = MeshCache()
         self._rng = np.random.default_rng(self.seed)
         self._observed = torch.zeros(0, dtype=torch.long)
@@ -120,20 +121,23 @@ class Mapper:
         self.map_version = 0
         self.last_graph_seq: int | None = None
         self.iterations = 0
-        self._warm = self.map_cfg.encoding.compile == "off"
+        self._warm = False
 
     def warm_up_queries(self, wait: bool = False) -> float:
-        """Compile the bank's inference for the query shapes (once; no-op with compile off).
+        """Compile the query kernels (once): the numba CPU kernels (``queries.cpu_kernels``)
+        and the bank's compiled inference for its query shapes (unless compile is off).
 
-        ``bank.infer`` runs compiled only for shapes compiled before, so queries would otherwise
-        stay eager. The first query calls this without waiting (the compile runs in the bank's
-        background thread and queries run eager until it is ready); ``wait=True`` blocks until
-        compiled (benchmarks). Returns the seconds it took.
+        Queries run on the eager torch path until the kernels are ready. The first query calls
+        this without waiting (the compiles run in background threads); ``wait=True`` blocks
+        until compiled (benchmarks). Returns the seconds it took.
         """
         if self._warm:
             return 0.0
         t0 = time.perf_counter()
-        self.bank.warm_up_pairs(wait=wait)
+        if self.query_cfg.cpu_kernels and self.bank.device.type == "cpu":
+            cpu_kernels.prepare(wait=wait)
+        if self.map_cfg.encoding.compile != "off":
+            self.bank.warm_up_pairs(wait=wait)
         self._warm = True
         return time.perf_counter() - t0
 
@@ -335,7 +339,7 @@ class Mapper:
         self.last_graph_seq = counters["last_graph_seq"]
         self.iterations = int(counters["iterations"])
         self._rng.bit_generator.state = state["rng"]
-        self.index = FieldIndex(self.bank)
+        self.index = FieldIndex(self.bank, kernels=self.query_cfg.cpu_kernels)
 
 
 def _numpy_to_tensors(state: Any) -> Any:

@@ -12,6 +12,8 @@ from typing import Any
 import numpy as np
 import torch
 
+from ngm_service.map import cpu_kernels
+
 _PARALLEL_MIN_POINTS = 16_384
 
 
@@ -23,12 +25,19 @@ class FieldIndex:
         field_ids: Optional fixed subset of field ids to index (e.g. trained fields only for a
             mesh); alive fields only. None indexes every alive field.
         workers: Threads of the kd-tree query (-1 = all cores).
+        kernels: Search a few hundred fields exhaustively with the numba kernel once compiled
+            (``map.cpu_kernels``; faster than the kd-tree there).
     """
 
     def __init__(
-        self, bank: Any, field_ids: Sequence[int] | torch.Tensor | None = None, workers: int = -1
+        self,
+        bank: Any,
+        field_ids: Sequence[int] | torch.Tensor | None = None,
+        workers: int = -1,
+        kernels: bool = True,
     ) -> None:
         self._bank = bank
+        self.kernels = kernels
         self._subset = None if field_ids is None else torch.as_tensor(field_ids).long().cpu()
         self._workers = workers
         self._version: int | None = None
@@ -99,6 +108,10 @@ class FieldIndex:
         if self._tree is None or not n:
             ids = np.full((n, k), -1, np.int64)
             return torch.from_numpy(ids), torch.from_numpy(np.full((n, k), np.inf, np.float32))
+        brute = cpu_kernels.knn(pts, self._centers_W, k, max_distance_m) if self.kernels else None
+        if brute is not None:
+            rows, dist = brute
+            return torch.from_numpy(self._ids_or_missing[rows]), torch.from_numpy(dist)
         # scipy splits a query over Python threads started per call: ~1 ms that only
         # pays off for large queries
         workers = self._workers if n >= _PARALLEL_MIN_POINTS else 1

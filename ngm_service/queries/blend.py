@@ -21,6 +21,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from ngm_service.map import cpu_kernels
 from ngm_service.map.neighbours import FieldIndex
 from ngm_service.queries.config import QueryConfig
 
@@ -187,6 +188,28 @@ def blend_pairs(
     return Blended(s=s, rgb=rgb, observed=pairs.observed)
 
 
+def _blend_kernel(
+    bank: Any, index: FieldIndex, p_W: torch.Tensor, cfg: QueryConfig, with_color: bool
+) -> Blended | None:
+    """:func:`blend` of one chunk by the numba kernel (``map.cpu_kernels``), None where it
+    does not apply (GPU, other encodings, not compiled yet, ``cfg.cpu_kernels`` off)."""
+    if (
+        not cfg.cpu_kernels
+        or cpu_kernels.ready() is None
+        or p_W.device.type != "cpu"
+        or p_W.shape[0] > cpu_kernels.MAX_POINTS
+    ):
+        return None
+    pts = p_W.numpy()
+    max_distance_m = float(bank.radius_m) + skip_distance_m(cfg)
+    ids, dist = index.knn(pts, cfg.knn, max_distance_m=max_distance_m)
+    done = cpu_kernels.blend_points(bank, pts, ids.numpy(), dist.numpy(), cfg)
+    if done is None:
+        return None
+    out = torch.from_numpy(done[0])
+    return Blended(out[:, 3], out[:, :3] if with_color else None, torch.from_numpy(done[1]))
+
+
 def blend(
     bank: Any, index: FieldIndex, p_W: torch.Tensor, cfg: QueryConfig, with_color: bool = False
 ) -> Blended:
@@ -207,9 +230,12 @@ def blend(
     with torch.no_grad():
         for start in range(0, p_W.shape[0], cfg.chunk_points):
             chunk = p_W[start : start + cfg.chunk_points]
-            pairs = find_pairs(bank, index, chunk, cfg)
-            vals = bank.infer_pairs(pairs.field, chunk[pairs.point])
-            parts.append(blend_pairs(chunk.shape[0], pairs, vals, pairs.weight, with_color))
+            part = _blend_kernel(bank, index, chunk, cfg, with_color)
+            if part is None:
+                pairs = find_pairs(bank, index, chunk, cfg)
+                vals = bank.infer_pairs(pairs.field, chunk[pairs.point])
+                part = blend_pairs(chunk.shape[0], pairs, vals, pairs.weight, with_color)
+            parts.append(part)
     if not parts:
         empty = p_W.new_zeros((0,))
         return Blended(empty, p_W.new_zeros((0, 3)) if with_color else None, empty.bool())

@@ -18,6 +18,9 @@ class QueryConfig(BaseModel):
     """xi of the blending weights softmax(-xi d), per metre."""
     skip_weight: float = Field(1e-3, ge=0, lt=0.5)
     """Blending weights below this are dropped and the rest renormalised (saves evaluations)."""
+    cpu_kernels: bool = True
+    """On CPU, answer queries without autograd with the numba kernels (``map.cpu_kernels``)
+    once compiled; false, or without numba, always uses the torch path."""
     chunk_points: int = Field(262_144, ge=1024)
     """Points evaluated per chunk (bounds memory for 10M-point queries)."""
     infer_batch_points: int = Field(131_072, ge=256)

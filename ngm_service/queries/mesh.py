@@ -134,7 +134,9 @@ def extract_mesh_steps(
     grid = mb.make_grid(
         voxel, cfg.mesh_block_cells, cfg.mesh_coarse_factor, bank.truncation_m, cfg.mesh_band_factor
     )
-    sub_index = FieldIndex(bank, mesh_field_ids(bank, cfg.mesh_min_iterations))
+    sub_index = FieldIndex(
+        bank, mesh_field_ids(bank, cfg.mesh_min_iterations), kernels=cfg.cpu_kernels
+    )
     centers = {int(i): c for i, c in zip(sub_index.field_ids, sub_index.centers_W, strict=True)}
     blocks = mb.candidate_blocks(grid, sub_index.centers_W, bank.radius_m, box)
     dirty, cache.dirty = cache.dirty, set()

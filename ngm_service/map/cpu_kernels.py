@@ -1,0 +1,187 @@
+"""When CPU queries run on the numba kernels of ``map.numba_kernels``, and their inputs.
+
+The kernels serve queries without autograd on a CPU bank with the permutohedral encoding,
+once numba is installed and has compiled them. The first compile takes ~10 s; ``prepare``
+starts it in a background thread at lowered priority (a service's warm-up), and until it has
+finished, and wherever the kernels do not apply, callers get None and use the torch path. A
+compile failure is logged once and leaves the torch path in place for good. After the compile
+no other signature may compile: a call with unexpected types raises instead of stalling a
+query for seconds, and the caller falls back.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import threading
+from types import ModuleType
+from typing import Any
+
+import numpy as np
+
+from ngm_service.core.compiled import COMPILE_NICENESS
+from ngm_service.core.thread_priority import lower_thread_priority
+
+logger = logging.getLogger(__name__)
+
+BRUTE_FORCE_MAX_FIELDS = 1024
+"""Exhaustive nearest-field search up to this many fields, the kd-tree beyond (measured on
+the 2-core CPU, 1,000 points: 60 fields 0.09 vs 0.56 ms, 500 fields 0.37 vs 0.84 ms, crossing
+near 1,700)."""
+
+
+MAX_POINTS = 4096
+"""Largest query chunk for the blend kernel. Scalar per point, it wins by its lack of fixed
+cost but loses on throughput to the compiled, vectorised torch path (2-core CPU, 12 levels,
+60 fields: 1 point 0.25 vs 2.0 ms, 1,000 points 2.7 vs 4.5 ms, 100,000 points 241 vs 167 ms;
+equal near 2,300 points, and the torch path's cost varies more with the map)."""
+
+
+class _State:
+    def __init__(self) -> None:
+        self.lock = threading.Lock()
+        self.thread: threading.Thread | None = None
+        self.module: ModuleType | None = None  # set once compiled
+        self.failed = False
+
+
+_STATE = _State()
+
+
+def available() -> bool:
+    """Whether numba is installed (the kernels can be compiled)."""
+    try:
+        import numba  # noqa: F401
+    except ImportError:
+        return False
+    return True
+
+
+def prepare(wait: bool = False) -> None:
+    """Start compiling the kernels (once per process); ``wait`` blocks until done."""
+    with _STATE.lock:
+        if _STATE.thread is None and not _STATE.failed and available():
+            _STATE.thread = threading.Thread(
+                target=_compile, args=(True,), name="ngm-compile-numba", daemon=True
+            )
+            _STATE.thread.start()
+        thread = _STATE.thread
+    if wait and thread is not None:
+        thread.join()
+
+
+def ready() -> ModuleType | None:
+    """The compiled kernel module, or None (not installed, compiling, or failed)."""
+    return _STATE.module
+
+
+def _compile(background: bool) -> None:
+    if background:
+        lower_thread_priority(COMPILE_NICENESS)
+    try:
+        import numba
+
+        if not os.environ.get("NUMBA_THREADING_LAYER"):
+            # the query thread and the worker may run kernels at once: a layer that allows it
+            # (tbb or omp; numba's own workqueue would abort the process)
+            numba.config.THREADING_LAYER = "threadsafe"
+        from ngm_service.map import numba_kernels as nk
+
+        _run_tiny(nk)
+        for kernel in (nk.permuto_blend, nk.knn_brute):
+            kernel.disable_compile()  # other signatures raise instead of compiling
+        _STATE.module = nk
+    except Exception as exc:  # numba problems must never break queries
+        _STATE.failed = True
+        logger.warning("numba query kernels unavailable, using the torch path: %s", exc)
+
+
+def _run_tiny(nk: ModuleType) -> None:
+    """Compile both kernels for the exact argument types the callers pass."""
+    L, C, T, H, cap = 2, 2, 16, 4, 1
+    f32 = np.float32
+    p_W = np.zeros((1, 3), f32)
+    ids, dist = np.zeros((1, 2), np.int64), np.zeros((1, 2), f32)
+    nk.knn_brute(p_W, np.zeros((cap, 3)), 1.0, ids, dist)
+    T_W_F = np.eye(4, dtype=f32)[None]
+    nk.permuto_blend(
+        p_W, ids, dist, T_W_F, np.zeros((cap, L, 3), f32), np.ones((L, 3), f32),
+        np.zeros(cap * C * L * T, f32), np.zeros((cap, H, L * C), f32), np.zeros((cap, H), f32),
+        np.zeros((cap, 4, H), f32), np.zeros((cap, 4), f32), f32(1.0), f32(10.0), f32(1e-3),
+        T, np.array([1, 2, 3], np.int64), np.zeros((1, 4), f32), np.zeros(1, np.bool_),
+    )  # fmt: skip
+
+
+def knn(
+    p_W: np.ndarray, centers_W: np.ndarray, k: int, max_distance_m: float
+) -> tuple[np.ndarray, np.ndarray] | None:
+    """Exhaustive k nearest centres (rows of ``centers_W``), or None where the kd-tree serves.
+
+    Returns:
+        ``(rows int64 [N, k] or -1, dist_m float32 [N, k] or inf)``.
+    """
+    nk = ready()
+    if nk is None or not 0 < len(centers_W) <= BRUTE_FORCE_MAX_FIELDS:
+        return None
+    pts = np.ascontiguousarray(p_W, np.float32).reshape(-1, 3)
+    rows = np.empty((pts.shape[0], k), np.int64)
+    dist = np.empty((pts.shape[0], k), np.float32)
+    bound = float(max_distance_m) if np.isfinite(max_distance_m) else np.finfo(np.float64).max
+    try:
+        nk.knn_brute(pts, np.ascontiguousarray(centers_W, np.float64), bound, rows, dist)
+    except Exception as exc:  # unexpected types: never stall or fail a query on this
+        logger.warning("numba nearest-field search failed, using the kd-tree: %s", exc)
+        return None
+    return rows, dist
+
+
+def blend_points(
+    bank: Any, p_W: np.ndarray, ids: np.ndarray, dist: np.ndarray, cfg: Any
+) -> tuple[np.ndarray, np.ndarray] | None:
+    """Blended raw ``(r, g, b, s)`` and the observed mask at points, or None where the torch
+    path serves (more than ``MAX_POINTS`` points, not compiled, not supported).
+
+    Args:
+        bank: The field bank (CPU, permutohedral encoding, else None is returned).
+        p_W: float32 ``[N, 3]`` points, world frame.
+        ids, dist: ``[N, k]`` nearest fields of each point (``FieldIndex.knn``).
+        cfg: ``QueryConfig`` (distance factor and skip weight).
+    """
+    nk = ready()
+    n = p_W.shape[0]
+    if nk is None or n > MAX_POINTS or not _supported(bank):
+        return None
+    out, observed = np.empty((n, 4), np.float32), np.empty(n, np.bool_)
+    try:
+        nk.permuto_blend(
+            np.ascontiguousarray(p_W, np.float32), np.ascontiguousarray(ids, np.int64),
+            np.ascontiguousarray(dist, np.float32), *_bank_arrays(bank),
+            np.float32(bank.radius_m), np.float32(cfg.distance_factor),
+            np.float32(cfg.skip_weight), int(bank.encoding.table_size), _primes(bank), out,
+            observed,
+        )  # fmt: skip
+    except Exception as exc:  # unexpected types: never stall or fail a query on this
+        logger.warning("numba query kernel failed, using the torch path: %s", exc)
+        return None
+    return out, observed
+
+
+def _supported(bank: Any) -> bool:
+    from ngm_service.map.encoding_permuto import PermutohedralEncoding
+
+    # anything else that answers ``infer_pairs`` (e.g. an analytic stand-in) has no tables
+    encoding = getattr(bank, "encoding", None)
+    return bank.device.type == "cpu" and isinstance(encoding, PermutohedralEncoding)
+
+
+def _primes(bank: Any) -> np.ndarray:
+    return np.asarray(bank.encoding._primes, np.int64)
+
+
+def _bank_arrays(bank: Any) -> tuple[np.ndarray, ...]:
+    """Zero-copy numpy views of what the kernel reads (the tensors are contiguous on CPU)."""
+    p = bank.params
+    views = [t.detach().numpy() for t in (bank.T_W_F, bank.shift, bank.encoding._sf)]
+    views.append(p["table"].detach().numpy().reshape(-1))
+    views += [p[k].detach().numpy() for k in ("w1", "b1", "w2", "b2")]
+    return tuple(np.ascontiguousarray(v, np.float32) for v in views)
