@@ -135,6 +135,9 @@ class Worker:
         """
         self.check_memory()
         lower_thread_priority(self._cfg.worker_niceness)
+        warm_up = getattr(self.mapper, "warm_up_queries", None)
+        if warm_up is not None:  # start the query compiles now, not at the first query
+            warm_up()
         while not stop.is_set():
             self._lanes.wake.clear()
             busy = self.turn(train=not drain.is_set())

@@ -55,8 +55,9 @@ def _d(rank, j, t):
 
 
 @njit(inline="always")
-def _level(u0, u1, u2, sh, sf, lo, table, stride, C, mask, primes, feat, f0):
-    """Features ``feat[f0:f0 + C]`` of one level of the permutohedral lattice at ``u``."""
+def _level_rows(u0, u1, u2, sh, sf, lo, mask, primes, rows, wts, j):
+    """Table rows and weights of the 4 simplex vertices of one lattice level at ``u``, into
+    ``rows[j:j + 4]`` and ``wts[j:j + 4]``."""
     c0 = (u0 + sh[0]) * sf[0]
     c1 = (u1 + sh[1]) * sf[1]
     c2 = (u2 + sh[2]) * sf[2]
@@ -89,11 +90,26 @@ def _level(u0, u1, u2, sh, sf, lo, table, stride, C, mask, primes, feat, f0):
     i1 = _row(m0, m1, m2, r0, r1, r2, 1, mask, primes, lo)
     i2 = _row(m0, m1, m2, r0, r1, r2, 2, mask, primes, lo)
     i3 = _row(m0, m1, m2, r0, r1, r2, 3, mask, primes, lo)
-    for c in range(C):
-        o = c * stride
-        feat[f0 + c] = (
-            w0 * table[i0 + o] + w1 * table[i1 + o] + w2 * table[i2 + o] + w3 * table[i3 + o]
-        )
+    rows[j], rows[j + 1], rows[j + 2], rows[j + 3] = i0, i1, i2, i3
+    wts[j], wts[j + 1], wts[j + 2], wts[j + 3] = w0, w1, w2, w3
+
+
+@njit(inline="always")
+def _gather(table, rows, wts, L, C, stride, feat):
+    """``feat[l C + c] = sum_v wts[4 l + v] table[rows[4 l + v] + c stride]``.
+
+    Apart from the index maths, so that the 4 L C loads (mostly cache misses: the tables of a
+    few dozen fields exceed the caches) are independent and overlap (1,000 points: -20 %)."""
+    for lvl in range(L):
+        j = 4 * lvl
+        for c in range(C):
+            o = c * stride
+            feat[lvl * C + c] = (
+                wts[j] * table[rows[j] + o]
+                + wts[j + 1] * table[rows[j + 1] + o]
+                + wts[j + 2] * table[rows[j + 2] + o]
+                + wts[j + 3] * table[rows[j + 3] + o]
+            )
 
 
 @njit(fastmath={"reassoc", "contract", "nsz"}, nogil=True, boundscheck=False)
@@ -161,6 +177,8 @@ def permuto_blend(p_W, ids, dist, T_W_F, shift, sf, table, w1, b1, w2, b2,
         hid = np.empty(H, np.float32)
         acc = np.empty(4, np.float32)
         w = np.empty(K, np.float32)
+        rows = np.empty(4 * L, np.int64)
+        wts = np.empty(4 * L, np.float32)
         for n in range(item * _CHUNK, min(N, (item + 1) * _CHUNK)):
             observed[n] = dist[n, 0] < radius
             if not observed[n]:
@@ -181,8 +199,9 @@ def permuto_blend(p_W, ids, dist, T_W_F, shift, sf, table, w1, b1, w2, b2,
                 u2 = (R[0, 2] * d0 + R[1, 2] * d1 + R[2, 2] * d2) * inv_2r + _F32(0.5)
                 for lvl in range(L):
                     lo = f * C * stride + lvl * table_size
-                    _level(u0, u1, u2, shift[f, lvl], sf[lvl], lo, table, stride, C, mask,
-                           primes, feat, lvl * C)  # fmt: skip
+                    sh, sfl = shift[f, lvl], sf[lvl]
+                    _level_rows(u0, u1, u2, sh, sfl, lo, mask, primes, rows, wts, 4 * lvl)
+                _gather(table, rows, wts, L, C, stride, feat)
                 _mlp_add(w1[f], b1[f], w2[f], b2[f], feat, hid, w[k], acc)
             out[n, :] = acc
 
