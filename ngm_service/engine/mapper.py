@@ -7,6 +7,7 @@ whose seq is not newer than the last applied one is reported as a duplicate and 
 
 from __future__ import annotations
 
+import threading
 import time
 from collections.abc import Generator
 from contextlib import AbstractContextManager, nullcontext
@@ -91,7 +92,10 @@ class Mapper:
         self.write_guard: WriteGuard | None = None
         """Held while a training step writes the bank (set by an engine whose queries run on
         another thread; the rest of the mapper's writers run under the engine's lock)."""
+        self._warm_lock = threading.Lock()
         self.reset()
+        if self._uses_cpu_kernels():
+            cpu_kernels.prepare()  # in the background; queries wait for it (one path)
 
     @classmethod
     def from_settings(cls, settings: Any, device: torch.device | str | None = None) -> Mapper:
@@ -123,23 +127,32 @@ class Mapper:
         self.iterations = 0
         self._warm = False
 
-    def warm_up_queries(self, wait: bool = False) -> float:
-        """Compile the query kernels (once): the numba CPU kernels (``queries.cpu_kernels``)
-        and the bank's compiled inference for its query shapes (unless compile is off).
+    def _uses_cpu_kernels(self) -> bool:
+        return self.query_cfg.cpu_kernels and self.device.type == "cpu"
 
-        Queries run on the eager torch path until the kernels are ready. The first query calls
-        this without waiting (the compiles run in background threads); ``wait=True`` blocks
-        until compiled (benchmarks). Returns the seconds it took.
+    def queries_ready(self) -> bool:
+        """False while the numba query kernels compile (queries would wait for them)."""
+        return not (self._uses_cpu_kernels() and cpu_kernels.compiling())
+
+    def warm_up_queries(self, wait: bool = False) -> float:
+        """Compile the query kernels (once): the numba CPU kernels (``queries.cpu_kernels``,
+        started at construction) and the bank's compiled inference for its query shapes
+        (unless compile is off).
+
+        The torch path runs eager for a shape until its compile is ready. The worker calls
+        this at start and every query before it runs (the compiles run in background threads);
+        ``wait=True`` blocks until compiled (benchmarks). Returns the seconds it took.
         """
-        if self._warm:
-            return 0.0
-        t0 = time.perf_counter()
-        if self.query_cfg.cpu_kernels and self.bank.device.type == "cpu":
-            cpu_kernels.prepare(wait=wait)
-        if self.map_cfg.encoding.compile != "off":
-            self.bank.warm_up_pairs(wait=wait)
-        self._warm = True
-        return time.perf_counter() - t0
+        with self._warm_lock:  # the worker and the query thread
+            if self._warm:
+                return 0.0
+            t0 = time.perf_counter()
+            if self._uses_cpu_kernels():
+                cpu_kernels.prepare(wait=wait)
+            if self.map_cfg.encoding.compile != "off":
+                self.bank.warm_up_pairs(wait=wait)
+            self._warm = True
+            return time.perf_counter() - t0
 
     # ------------------------------------------------------------------ ingest
     def add_keyframe(self, kf: Keyframe) -> IngestResult:

@@ -135,9 +135,7 @@ class Worker:
         """
         self.check_memory()
         lower_thread_priority(self._cfg.worker_niceness)
-        warm_up = getattr(self.mapper, "warm_up_queries", None)
-        if warm_up is not None:  # start the query compiles now, not at the first query
-            warm_up()
+        self._start_warm_up()
         while not stop.is_set():
             self._lanes.wake.clear()
             busy = self.turn(train=not drain.is_set())
@@ -146,6 +144,16 @@ class Worker:
                 return
             if not busy:
                 self._lanes.wake.wait(self.idle_wait_s())
+
+    def _start_warm_up(self) -> None:
+        """Start the query compiles now, not at the first query (never fatal)."""
+        warm_up = getattr(self.mapper, "warm_up_queries", None)
+        if warm_up is None:
+            return
+        try:
+            warm_up()
+        except Exception:  # queries run eager (or retry the warm-up) instead
+            logger.exception("query warm-up failed")
 
     def turn(self, *, train: bool = True) -> bool:
         """One turn of the loop (see the module doc).

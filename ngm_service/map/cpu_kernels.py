@@ -1,12 +1,14 @@
 """When CPU queries run on the numba kernels of ``map.numba_kernels``, and their inputs.
 
 The kernels serve queries without autograd on a CPU bank with the permutohedral encoding,
-once numba is installed and has compiled them. The first compile takes ~10 s; ``prepare``
-starts it in a background thread at lowered priority (a service's warm-up), and until it has
-finished, and wherever the kernels do not apply, callers get None and use the torch path. A
-compile failure is logged once and leaves the torch path in place for good. After the compile
-no other signature may compile: a call with unexpected types raises instead of stalling a
-query for seconds, and the caller falls back.
+once numba is installed and has compiled them: about 15 s the first time on a 2-core CPU, then
+~2.5 s per process to load numba's cache. ``prepare`` starts that in a background thread at
+lowered priority (``Mapper`` does at construction; a service reports ready once it is done).
+A query that arrives meanwhile waits for it rather than taking the torch path, so one process
+answers with one path (the two agree to float rounding, not bit for bit). Where the kernels do
+not apply, or after a logged compile failure, callers get None and use the torch path. After
+the compile no other signature may compile: a call with unexpected types raises instead of
+stalling a query for seconds, and the caller falls back.
 """
 
 from __future__ import annotations
@@ -14,6 +16,7 @@ from __future__ import annotations
 import logging
 import os
 import threading
+import time
 from types import ModuleType
 from typing import Any
 
@@ -30,11 +33,13 @@ the 2-core CPU, 1,000 points: 60 fields 0.09 vs 0.56 ms, 500 fields 0.37 vs 0.84
 near 1,700)."""
 
 
-MAX_POINTS = 4096
+MAX_POINTS = 8192
 """Largest query chunk for the blend kernel. Scalar per point, it wins by its lack of fixed
-cost but loses on throughput to the compiled, vectorised torch path (2-core CPU, 12 levels,
-60 fields: 1 point 0.25 vs 2.0 ms, 1,000 points 2.7 vs 4.5 ms, 100,000 points 241 vs 167 ms;
-equal near 2,300 points, and the torch path's cost varies more with the map)."""
+cost, but the compiled, vectorised torch path has the higher throughput. Measured (2-core CPU,
+12 levels, 60 fields, a new point set per query), kernel vs torch path: 1 point 0.25 vs 2.0 ms,
+1,000 points 2.3 vs 4.0, 4,000 points 8.2 vs 10.9, 8,000 points 15.9 vs 17.7; at 100,000
+points 241 vs 167 ms. 8,192 covers eight coalesced 1,000-point queries."""
+_WAIT_S = 120.0  # longest wait of a query for a compile in flight (then the torch path)
 
 
 class _State:
@@ -43,6 +48,7 @@ class _State:
         self.thread: threading.Thread | None = None
         self.module: ModuleType | None = None  # set once compiled
         self.failed = False
+        self.warned: set[str] = set()
 
 
 _STATE = _State()
@@ -70,27 +76,43 @@ def prepare(wait: bool = False) -> None:
         thread.join()
 
 
+def compiling() -> bool:
+    """Whether a compile is in flight (a service is not ready meanwhile)."""
+    thread = _STATE.thread
+    return thread is not None and thread.is_alive()
+
+
 def ready() -> ModuleType | None:
-    """The compiled kernel module, or None (not installed, compiling, or failed)."""
+    """The compiled kernel module, or None (not installed, not prepared, or failed); waits for
+    a compile in flight, so that a process never switches paths under its callers."""
+    thread = _STATE.thread
+    if _STATE.module is None and thread is not None and thread.is_alive():
+        thread.join(_WAIT_S)
     return _STATE.module
 
 
 def _compile(background: bool) -> None:
-    if background:
-        lower_thread_priority(COMPILE_NICENESS)
     try:
+        if background:
+            lower_thread_priority(COMPILE_NICENESS)
         import numba
 
         if not os.environ.get("NUMBA_THREADING_LAYER"):
-            # the query thread and the worker may run kernels at once: a layer that allows it
-            # (tbb or omp; numba's own workqueue would abort the process)
+            # several engines in one process (tests, benchmarks) may run kernels at once: a
+            # layer that allows it (omp or tbb; numba's own workqueue would abort the process)
             numba.config.THREADING_LAYER = "threadsafe"
         from ngm_service.map import numba_kernels as nk
 
+        t0 = time.perf_counter()
         _run_tiny(nk)
         for kernel in (nk.permuto_blend, nk.knn_brute):
             kernel.disable_compile()  # other signatures raise instead of compiling
         _STATE.module = nk
+        logger.info(
+            "numba query kernels ready in %.1f s (threading layer %s)",
+            time.perf_counter() - t0,
+            numba.threading_layer(),
+        )
     except Exception as exc:  # numba problems must never break queries
         _STATE.failed = True
         logger.warning("numba query kernels unavailable, using the torch path: %s", exc)
@@ -107,9 +129,30 @@ def _run_tiny(nk: ModuleType) -> None:
     nk.permuto_blend(
         p_W, ids, dist, T_W_F, np.zeros((cap, L, 3), f32), np.ones((L, 3), f32),
         np.zeros(cap * C * L * T, f32), np.zeros((cap, H, L * C), f32), np.zeros((cap, H), f32),
-        np.zeros((cap, 4, H), f32), np.zeros((cap, 4), f32), f32(1.0), f32(10.0), f32(1e-3),
-        T, np.array([1, 2, 3], np.int64), np.zeros((1, 4), f32), np.zeros(1, np.bool_),
+        np.zeros((cap, 4, H), f32), np.zeros((cap, 4), f32), f32(1.0), f32(0.5), f32(10.0),
+        f32(1e-3), T, np.array([1, 2, 3], np.int64), np.zeros((1, 4), f32), np.zeros(1, np.bool_),
     )  # fmt: skip
+
+
+def _arg(a: np.ndarray, dtype: type) -> np.ndarray:
+    """``a`` as the compiled signature wants it: C-contiguous, writeable, of ``dtype``."""
+    return np.require(a, dtype, ["C", "W"])
+
+
+def _run(what: str, kernel: Any, *args: Any) -> bool:
+    """Run a kernel on the caller's thread count; False (logged once) if it refused."""
+    import numba
+    import torch
+
+    numba.set_num_threads(max(1, min(torch.get_num_threads(), numba.config.NUMBA_NUM_THREADS)))
+    try:
+        kernel(*args)
+    except Exception as exc:  # unexpected types: never stall or fail a query on this
+        if what not in _STATE.warned:
+            _STATE.warned.add(what)
+            logger.warning("numba %s failed, using the torch path: %s", what, exc)
+        return False
+    return True
 
 
 def knn(
@@ -118,60 +161,64 @@ def knn(
     """Exhaustive k nearest centres (rows of ``centers_W``), or None where the kd-tree serves.
 
     Returns:
-        ``(rows int64 [N, k] or -1, dist_m float32 [N, k] or inf)``.
+        ``(rows int64 [N, k] or -1, dist_m float32 [N, k] or inf)``; centres at
+        ``max_distance_m`` or farther, and every neighbour of a non-finite point, are missing.
     """
-    nk = ready()
-    if nk is None or not 0 < len(centers_W) <= BRUTE_FORCE_MAX_FIELDS:
+    if k < 1 or not 0 < len(centers_W) <= BRUTE_FORCE_MAX_FIELDS:
         return None
-    pts = np.ascontiguousarray(p_W, np.float32).reshape(-1, 3)
+    nk = ready()
+    if nk is None:
+        return None
+    pts = _arg(p_W, np.float32).reshape(-1, 3)
     rows = np.empty((pts.shape[0], k), np.int64)
     dist = np.empty((pts.shape[0], k), np.float32)
-    bound = float(max_distance_m) if np.isfinite(max_distance_m) else np.finfo(np.float64).max
-    try:
-        nk.knn_brute(pts, np.ascontiguousarray(centers_W, np.float64), bound, rows, dist)
-    except Exception as exc:  # unexpected types: never stall or fail a query on this
-        logger.warning("numba nearest-field search failed, using the kd-tree: %s", exc)
+    bound = max(0.0, min(float(max_distance_m), np.sqrt(np.finfo(np.float64).max)))
+    centers = _arg(centers_W, np.float64)
+    if not _run("nearest-field search", nk.knn_brute, pts, centers, bound, rows, dist):
         return None
     return rows, dist
+
+
+def supports(bank: Any) -> bool:
+    """Whether the blend kernel can evaluate this bank (CPU, permutohedral encoding)."""
+    from ngm_service.map.encoding_permuto import PermutohedralEncoding
+
+    # anything else that answers ``infer_pairs`` (e.g. an analytic stand-in) has no tables
+    encoding = getattr(bank, "encoding", None)
+    return bank.device.type == "cpu" and isinstance(encoding, PermutohedralEncoding)
 
 
 def blend_points(
     bank: Any, p_W: np.ndarray, ids: np.ndarray, dist: np.ndarray, cfg: Any
 ) -> tuple[np.ndarray, np.ndarray] | None:
     """Blended raw ``(r, g, b, s)`` and the observed mask at points, or None where the torch
-    path serves (more than ``MAX_POINTS`` points, not compiled, not supported).
+    path serves (more than ``MAX_POINTS`` points, not compiled, not :func:`supports`).
 
     Args:
-        bank: The field bank (CPU, permutohedral encoding, else None is returned).
+        bank: The field bank.
         p_W: float32 ``[N, 3]`` points, world frame.
         ids, dist: ``[N, k]`` nearest fields of each point (``FieldIndex.knn``).
         cfg: ``QueryConfig`` (distance factor and skip weight).
     """
-    nk = ready()
     n = p_W.shape[0]
-    if nk is None or n > MAX_POINTS or not _supported(bank):
+    if n > MAX_POINTS or not supports(bank):
+        return None
+    nk = ready()
+    ids = _arg(ids, np.int64)
+    # the kernel reads without bounds checks: ids of another bank state (e.g. a stale index)
+    # go to the torch path, which raises
+    if nk is None or (ids.size and not -1 <= ids.min() <= ids.max() < bank.T_W_F.shape[0]):
         return None
     out, observed = np.empty((n, 4), np.float32), np.empty(n, np.bool_)
-    try:
-        nk.permuto_blend(
-            np.ascontiguousarray(p_W, np.float32), np.ascontiguousarray(ids, np.int64),
-            np.ascontiguousarray(dist, np.float32), *_bank_arrays(bank),
-            np.float32(bank.radius_m), np.float32(cfg.distance_factor),
-            np.float32(cfg.skip_weight), int(bank.encoding.table_size), _primes(bank), out,
-            observed,
-        )  # fmt: skip
-    except Exception as exc:  # unexpected types: never stall or fail a query on this
-        logger.warning("numba query kernel failed, using the torch path: %s", exc)
+    scalars = (
+        np.float32(bank.radius_m), np.float32(0.5 / bank.radius_m),
+        np.float32(cfg.distance_factor), np.float32(cfg.skip_weight),
+        int(bank.encoding.table_size), _primes(bank),
+    )  # fmt: skip
+    args = (_arg(p_W, np.float32), ids, _arg(dist, np.float32), *_bank_arrays(bank), *scalars)
+    if not _run("query kernel", nk.permuto_blend, *args, out, observed):
         return None
     return out, observed
-
-
-def _supported(bank: Any) -> bool:
-    from ngm_service.map.encoding_permuto import PermutohedralEncoding
-
-    # anything else that answers ``infer_pairs`` (e.g. an analytic stand-in) has no tables
-    encoding = getattr(bank, "encoding", None)
-    return bank.device.type == "cpu" and isinstance(encoding, PermutohedralEncoding)
 
 
 def _primes(bank: Any) -> np.ndarray:

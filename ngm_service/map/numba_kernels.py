@@ -152,7 +152,7 @@ def _weights(dist, ids, n, radius, xi, skip, w):
 
 @njit(parallel=True, nogil=True, boundscheck=False, cache=True)
 def permuto_blend(p_W, ids, dist, T_W_F, shift, sf, table, w1, b1, w2, b2,
-                  radius, xi, skip, table_size, primes, out, observed):  # fmt: skip
+                  radius, inv_2r, xi, skip, table_size, primes, out, observed):  # fmt: skip
     """Blended raw outputs ``(r, g, b, s)`` at N points; 1 where no field covers the point.
 
     Args:
@@ -161,7 +161,8 @@ def permuto_blend(p_W, ids, dist, T_W_F, shift, sf, table, w1, b1, w2, b2,
         T_W_F: float32 ``[cap, 4, 4]`` field poses; shift: float32 ``[cap, L, 3]``.
         sf: float32 ``[L, 3]`` lattice scale factors; table: float32 flat ``[cap, C, L, T]``.
         w1, b1, w2, b2: float32 per-field MLP weights (``FieldBank.params``).
-        radius, xi, skip: float32 field radius, distance factor, skip weight.
+        radius, inv_2r, xi, skip: float32 field radius r, 1 / (2 r) (rounded once, as the
+            torch path does), distance factor, skip weight.
         table_size: T; primes: int64 ``[3]`` hash factors already reduced mod T.
         out: float32 ``[N, 4]`` written; observed: bool ``[N]`` written.
     """
@@ -171,7 +172,6 @@ def permuto_blend(p_W, ids, dist, T_W_F, shift, sf, table, w1, b1, w2, b2,
     C = D // L
     mask = table_size - 1
     stride = L * table_size
-    inv_2r = _F32(0.5) / radius
     for item in prange((N + _CHUNK - 1) // _CHUNK):
         feat = np.empty(D, np.float32)
         hid = np.empty(H, np.float32)
@@ -228,7 +228,7 @@ def knn_brute(p_W, centers_W, max_dist_m, ids, dist):
             for f in range(F):
                 dx, dy, dz = x - centers_W[f, 0], y - centers_W[f, 1], z - centers_W[f, 2]
                 d2 = dx * dx + dy * dy + dz * dz
-                if d2 >= best[K - 1]:
+                if not d2 < best[K - 1]:  # (also skips NaN: such a point has no neighbour)
                     continue
                 j = K - 1  # insertion into the sorted best list
                 while j > 0 and best[j - 1] > d2:

@@ -195,9 +195,9 @@ def _blend_kernel(
     does not apply (GPU, other encodings, not compiled yet, ``cfg.cpu_kernels`` off)."""
     if (
         not cfg.cpu_kernels
-        or cpu_kernels.ready() is None
-        or p_W.device.type != "cpu"
         or p_W.shape[0] > cpu_kernels.MAX_POINTS
+        or not cpu_kernels.supports(bank)
+        or cpu_kernels.ready() is None
     ):
         return None
     pts = p_W.numpy()

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import threading
+
 import numpy as np
 import pytest
 import torch
@@ -36,9 +38,9 @@ def both_paths(bank, p_W: torch.Tensor, cfg: QueryConfig):
     return torch_out, kernel_out
 
 
-@pytest.mark.parametrize("knn", [1, 2, 3])
-def test_blend_kernel_equals_torch_path(knn: int) -> None:
-    bank = make_bank("permutohedral", levels=12)
+@pytest.mark.parametrize(("knn", "levels"), [(1, 12), (2, 12), (3, 12), (2, 16)])
+def test_blend_kernel_equals_torch_path(knn: int, levels: int) -> None:
+    bank = make_bank("permutohedral", levels=levels)
     cfg = QueryConfig(knn=knn)
     p_W = query_points(bank, 3000)
     ref, got = both_paths(bank, p_W, cfg)
@@ -49,7 +51,7 @@ def test_blend_kernel_equals_torch_path(knn: int) -> None:
     assert torch.all(got.s[~got.observed] == 1.0)
 
 
-def test_blend_kernel_is_used_and_is_faster_per_point() -> None:
+def test_blend_kernel_is_used_for_small_queries() -> None:
     """The kernel answers (no torch pair inference) for a small query."""
     bank = make_bank("permutohedral", levels=12)
     p_W = query_points(bank, 500, seed=2)
@@ -73,9 +75,39 @@ def test_large_chunks_and_other_encodings_use_torch_path() -> None:
     hashed = make_bank("hashgrid")
     ids, dist = FieldIndex(hashed).knn(few, 2)
     assert cpu_kernels.blend_points(hashed, few, ids.numpy(), dist.numpy(), QueryConfig()) is None
-    # and the blend of the hash grid still answers, through the torch path
-    ref, got = both_paths(hashed, torch.from_numpy(few), QueryConfig())
-    torch.testing.assert_close(got.s, ref.s)
+    # ids that this bank does not have (e.g. from a stale index) are never read unchecked
+    bad = ids.numpy().copy()
+    bad[0, 0] = bank.capacity
+    assert cpu_kernels.blend_points(bank, few, bad, dist.numpy(), QueryConfig()) is None
+
+
+def test_removed_fields_and_growth_after_the_compile() -> None:
+    """The kernel reads the bank's current arrays: a removed slot in the middle and a capacity
+    that doubled after the kernels were compiled."""
+    bank = make_bank("permutohedral", levels=12)  # capacity 8, 5 fields
+    bank.remove_fields(torch.tensor([1]))
+    bank.add_fields(torch.rand(9, 3) * 3, [3] * 9)
+    assert bank.capacity > 8
+    ref, got = both_paths(bank, query_points(bank, 2000, seed=6), QueryConfig())
+    assert torch.equal(got.observed, ref.observed)
+    torch.testing.assert_close(got.s, ref.s, atol=2e-6, rtol=1e-5)
+
+
+def test_concurrent_calls_agree() -> None:
+    bank = make_bank("permutohedral", levels=12)
+    p_W = query_points(bank, 3000, seed=7)
+    index, cfg = FieldIndex(bank), QueryConfig()
+    ref = blend(bank, index, p_W, cfg).s
+    results: list[torch.Tensor] = []
+    threads = [
+        threading.Thread(target=lambda: results.append(blend(bank, index, p_W, cfg).s))
+        for _ in range(4)
+    ]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join(60)
+    assert len(results) == 4 and all(torch.equal(r, ref) for r in results)
 
 
 @pytest.mark.parametrize("k", [1, 2, 4, 7])
@@ -88,6 +120,30 @@ def test_brute_force_knn_equals_kd_tree(k: int) -> None:
         assert torch.equal(ids, ref_ids)
         torch.testing.assert_close(d, ref_d)
         assert torch.all(torch.isinf(d[ids < 0]))
+
+
+def test_brute_force_knn_edge_cases() -> None:
+    centers = np.array([[0.0, 0, 0], [1.0, 0, 0]])
+    assert cpu_kernels.knn(np.zeros((3, 3), np.float32), centers, 0, 1.0) is None
+    pts = np.array([[np.nan, 0, 0], [0.1, 0, 0], [np.inf, 0, 0]], np.float32)
+    rows, dist = cpu_kernels.knn(pts, centers, 2, np.inf)
+    assert rows.tolist() == [[-1, -1], [0, 1], [-1, -1]]
+    assert np.isinf(dist[[0, 2]]).all() and dist[1].tolist() == pytest.approx([0.1, 0.9])
+    rows, _ = cpu_kernels.knn(pts[1:2], centers, 2, -1.0)  # a negative bound finds nothing
+    assert rows.tolist() == [[-1, -1]]
+
+
+def test_mapper_switch_and_readiness() -> None:
+    from ngm_service.config import load_settings
+    from ngm_service.engine.mapper import Mapper
+
+    settings = load_settings("cpu", device="cpu")
+    mapper = Mapper.from_settings(settings)
+    assert mapper.index.kernels and mapper.queries_ready()
+    off = settings.model_copy(
+        update={"queries": settings.queries.model_copy(update={"cpu_kernels": False})}
+    )
+    assert not Mapper.from_settings(off).index.kernels
 
 
 def test_compiled_kernels_refuse_other_types() -> None:
