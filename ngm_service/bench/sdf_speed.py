@@ -28,7 +28,7 @@ def sdf_speed(
         settings: The profile's settings.
         device: Torch device.
         fields: Fields in the map.
-        sizes: Points per query (7 timed queries each, 3 from 1M points on).
+        sizes: Points per query (21 timed queries each below 100k points, 7 below 1M, else 3).
 
     Returns:
         ``{"fields", "warmup_s", "compile_active", "sizes": [{"points", "median_ms",
@@ -48,9 +48,12 @@ def sdf_speed(
     rows = []
     for n in sizes:
         pts = rng.uniform((0.0, 0.0, 0.0), _BOX_M, (n, 3)).astype(np.float32)
-        out = mapper.sdf(pts)  # untimed: first-use allocations
+        # untimed: first-use allocations, and small queries settle over their first dozen
+        # calls (right after the training bench: 4.5 ms, then 2.4 ms for 1,000 points)
+        for _ in range(20 if n < 100_000 else 1):
+            out = mapper.sdf(pts)
         ms = []
-        for _ in range(7 if n < 1_000_000 else 3):
+        for _ in range(21 if n < 100_000 else 7 if n < 1_000_000 else 3):
             t0 = time.perf_counter()
             mapper.sdf(pts)
             ms.append(1e3 * (time.perf_counter() - t0))
