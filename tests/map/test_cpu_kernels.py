@@ -157,3 +157,37 @@ def test_compiled_kernels_refuse_other_types() -> None:
     # the wrapper converts its inputs, so the same call through it answers
     rows, d = cpu_kernels.knn(np.zeros((4, 3), np.float64), np.zeros((2, 3)), 2, 1.0)
     assert rows.shape == (4, 2) and np.all(d == 0.0)
+
+
+def test_finite_difference_gradient_through_the_kernel() -> None:
+    from ngm_service.queries.sdf import sdf_gradient
+
+    bank = make_bank("permutohedral", levels=12)
+    p_W = query_points(bank, 400, seed=8)
+    cfg = QueryConfig(gradient_mode="fd")
+    off = cfg.model_copy(update={"cpu_kernels": False})
+    ref = sdf_gradient(bank, FieldIndex(bank, kernels=False), p_W, off)
+    got = sdf_gradient(bank, FieldIndex(bank), p_W, cfg)
+    assert ref.abs().max() > 0
+    torch.testing.assert_close(got, ref, atol=2e-3, rtol=1e-3)  # differences of 1e-6 / 1e-2 m
+
+
+def test_compile_failure_leaves_the_torch_path(
+    monkeypatch: pytest.MonkeyPatch, caplog: pytest.LogCaptureFixture
+) -> None:
+    monkeypatch.setattr(cpu_kernels, "_STATE", cpu_kernels._State())
+
+    def broken(_nk) -> None:
+        raise RuntimeError("no LLVM today")
+
+    monkeypatch.setattr(cpu_kernels, "_run_tiny", broken)
+    cpu_kernels.prepare(wait=True)
+    assert cpu_kernels.ready() is None and not cpu_kernels.compiling()
+    assert "no LLVM today" in caplog.text
+    bank = make_bank("permutohedral", levels=12)
+    p_W = query_points(bank, 300, seed=9)
+    calls = []
+    original = bank.infer_pairs
+    bank.infer_pairs = lambda *a, **k: calls.append(1) or original(*a, **k)
+    out = blend(bank, FieldIndex(bank), p_W, QueryConfig())
+    assert calls == [1] and out.s.shape == (300,)
