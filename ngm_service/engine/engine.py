@@ -172,13 +172,6 @@ class MappingEngine:
         """True while the worker accepts commands."""
         return self._accepting and self._thread is not None and self._thread.is_alive()
 
-    @property
-    def ready(self) -> bool:
-        """Running, and the mapper's query kernels are compiled (queries answer at full speed:
-        a client's ``wait_until_ready`` waits for the first start's compile)."""
-        queries_ready = getattr(self._worker.mapper, "queries_ready", None)
-        return self.running and (queries_ready is None or bool(queries_ready()))
-
     def _run(self) -> None:
         try:
             self._worker.run(self._stop, self._drain)

@@ -17,6 +17,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from ngm_service.core.errors import InvalidInput
 from ngm_service.core.geometry import backproject_depth
 from ngm_service.core.types import (
     GraphUpdate,
@@ -95,7 +96,9 @@ class Mapper:
         self._warm_lock = threading.Lock()
         self.reset()
         if self._uses_cpu_kernels():
-            cpu_kernels.prepare()  # in the background; queries wait for it (one path)
+            # before any query (one path per process): ~2.5 s from numba's cache, ~15 s the
+            # first time after an install
+            cpu_kernels.prepare()
 
     @classmethod
     def from_settings(cls, settings: Any, device: torch.device | str | None = None) -> Mapper:
@@ -130,14 +133,9 @@ class Mapper:
     def _uses_cpu_kernels(self) -> bool:
         return self.query_cfg.cpu_kernels and self.device.type == "cpu"
 
-    def queries_ready(self) -> bool:
-        """False while the numba query kernels compile (queries would wait for them)."""
-        return not (self._uses_cpu_kernels() and cpu_kernels.compiling())
-
     def warm_up_queries(self, wait: bool = False) -> float:
-        """Compile the query kernels (once): the numba CPU kernels (``queries.cpu_kernels``,
-        started at construction) and the bank's compiled inference for its query shapes
-        (unless compile is off).
+        """Compile (once) the bank's torch inference for its query shapes (no-op with compile
+        off; the numba CPU kernels of ``queries.cpu_kernels`` were loaded at construction).
 
         The torch path runs eager for a shape until its compile is ready. The worker calls
         this at start and every query before it runs (the compiles run in background threads);
@@ -147,8 +145,6 @@ class Mapper:
             if self._warm:
                 return 0.0
             t0 = time.perf_counter()
-            if self._uses_cpu_kernels():
-                cpu_kernels.prepare(wait=wait)
             if self.map_cfg.encoding.compile != "off":
                 self.bank.warm_up_pairs(wait=wait)
             self._warm = True
@@ -249,7 +245,16 @@ class Mapper:
     def sdf(
         self, p_W: np.ndarray, *, with_grad: bool = False, with_color: bool = False
     ) -> SdfResult:
-        """Blended SDF (metres), observed mask, optional gradient and colour at points."""
+        """Blended SDF (metres), observed mask, optional gradient and colour at points.
+
+        Raises:
+            InvalidInput: ``p_W`` is not ``[N, 3]`` or holds NaN or infinite coordinates.
+        """
+        pts = np.asarray(p_W)
+        if pts.ndim != 2 or pts.shape[1] != 3:
+            raise InvalidInput(f"p_W: expected [N, 3] points, got shape {list(pts.shape)}")
+        if not np.isfinite(pts).all():
+            raise InvalidInput("p_W: holds NaN or infinite coordinates")
         self.warm_up_queries()
         return query_sdf(
             self.bank, self.index, p_W, self.query_cfg, with_grad=with_grad, with_color=with_color

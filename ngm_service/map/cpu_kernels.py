@@ -1,14 +1,14 @@
 """When CPU queries run on the numba kernels of ``map.numba_kernels``, and their inputs.
 
 The kernels serve queries without autograd on a CPU bank with the permutohedral encoding,
-once numba is installed and has compiled them: about 15 s the first time on a 2-core CPU, then
-~2.5 s per process to load numba's cache. ``prepare`` starts that in a background thread at
-lowered priority (``Mapper`` does at construction; a service reports ready once it is done).
-A query that arrives meanwhile waits for it rather than taking the torch path, so one process
-answers with one path (the two agree to float rounding, not bit for bit). Where the kernels do
-not apply, or after a logged compile failure, callers get None and use the torch path. After
-the compile no other signature may compile: a call with unexpected types raises instead of
-stalling a query for seconds, and the caller falls back.
+once numba is installed and has compiled them: about 15 s the first time on a 2-core CPU (and
+in a fresh container without a kept cache), then ~2.5 s per process to load numba's cache.
+``prepare`` does that in the calling thread; ``Mapper`` calls it at construction, before any
+query can run, so that a process answers with one path throughout (the two agree to float
+rounding, not bit for bit). Where the kernels do not apply, or after a logged compile failure,
+callers get None and use the torch path. After the compile no other signature may compile: a
+call with unexpected types raises instead of stalling a query for seconds, and the caller
+falls back.
 """
 
 from __future__ import annotations
@@ -21,9 +21,6 @@ from types import ModuleType
 from typing import Any
 
 import numpy as np
-
-from ngm_service.core.compiled import COMPILE_NICENESS
-from ngm_service.core.thread_priority import lower_thread_priority
 
 logger = logging.getLogger(__name__)
 
@@ -38,14 +35,13 @@ MAX_POINTS = 8192
 cost, but the compiled, vectorised torch path has the higher throughput. Measured (2-core CPU,
 12 levels, 60 fields, a new point set per query), kernel vs torch path: 1 point 0.25 vs 2.0 ms,
 1,000 points 2.3 vs 4.0, 4,000 points 8.2 vs 10.9, 8,000 points 15.9 vs 17.7; at 100,000
-points 241 vs 167 ms. 8,192 covers eight coalesced 1,000-point queries."""
-_WAIT_S = 120.0  # longest wait of a query for a compile in flight (then the torch path)
+points 241 vs 167 ms. 8,192 (below the crossing, which the map moves) covers eight coalesced
+1,000-point queries."""
 
 
 class _State:
     def __init__(self) -> None:
         self.lock = threading.Lock()
-        self.thread: threading.Thread | None = None
         self.module: ModuleType | None = None  # set once compiled
         self.failed = False
         self.warned: set[str] = set()
@@ -63,38 +59,26 @@ def available() -> bool:
     return True
 
 
-def prepare(wait: bool = False) -> None:
-    """Start compiling the kernels (once per process); ``wait`` blocks until done."""
+def prepare() -> ModuleType | None:
+    """Compile (or load from numba's cache) the kernels, once per process, in the calling
+    thread; concurrent callers wait for the one compile.
+
+    Returns:
+        The kernel module, or None (numba not installed, or the compile failed: logged).
+    """
     with _STATE.lock:
-        if _STATE.thread is None and not _STATE.failed and available():
-            _STATE.thread = threading.Thread(
-                target=_compile, args=(True,), name="ngm-compile-numba", daemon=True
-            )
-            _STATE.thread.start()
-        thread = _STATE.thread
-    if wait and thread is not None:
-        thread.join()
-
-
-def compiling() -> bool:
-    """Whether a compile is in flight (a service is not ready meanwhile)."""
-    thread = _STATE.thread
-    return thread is not None and thread.is_alive()
-
-
-def ready() -> ModuleType | None:
-    """The compiled kernel module, or None (not installed, not prepared, or failed); waits for
-    a compile in flight, so that a process never switches paths under its callers."""
-    thread = _STATE.thread
-    if _STATE.module is None and thread is not None and thread.is_alive():
-        thread.join(_WAIT_S)
+        if _STATE.module is None and not _STATE.failed and available():
+            _compile()
     return _STATE.module
 
 
-def _compile(background: bool) -> None:
+def ready() -> ModuleType | None:
+    """The compiled kernel module, or None (not installed, not prepared, or failed)."""
+    return _STATE.module
+
+
+def _compile() -> None:
     try:
-        if background:
-            lower_thread_priority(COMPILE_NICENESS)
         import numba
 
         if not os.environ.get("NUMBA_THREADING_LAYER"):
@@ -104,6 +88,7 @@ def _compile(background: bool) -> None:
         from ngm_service.map import numba_kernels as nk
 
         t0 = time.perf_counter()
+        logger.info("loading or compiling the numba query kernels (~15 s the first time)")
         _run_tiny(nk)
         for kernel in (nk.permuto_blend, nk.knn_brute):
             kernel.disable_compile()  # other signatures raise instead of compiling
@@ -204,10 +189,14 @@ def blend_points(
     if n > MAX_POINTS or not supports(bank):
         return None
     nk = ready()
-    ids = _arg(ids, np.int64)
+    ids, dist = _arg(ids, np.int64), _arg(dist, np.float32)
+    if nk is None or ids.ndim != 2 or ids.shape[1] < 1 or ids.shape != dist.shape:
+        return None
+    if p_W.shape != (n, 3):
+        return None
     # the kernel reads without bounds checks: ids of another bank state (e.g. a stale index)
     # go to the torch path, which raises
-    if nk is None or (ids.size and not -1 <= ids.min() <= ids.max() < bank.T_W_F.shape[0]):
+    if ids.shape[0] != n or (ids.size and not -1 <= ids.min() <= ids.max() < _slots(bank)):
         return None
     out, observed = np.empty((n, 4), np.float32), np.empty(n, np.bool_)
     scalars = (
@@ -215,10 +204,16 @@ def blend_points(
         np.float32(cfg.distance_factor), np.float32(cfg.skip_weight),
         int(bank.encoding.table_size), _primes(bank),
     )  # fmt: skip
-    args = (_arg(p_W, np.float32), ids, _arg(dist, np.float32), *_bank_arrays(bank), *scalars)
+    args = (_arg(p_W, np.float32), ids, dist, *_bank_arrays(bank), *scalars)
     if not _run("query kernel", nk.permuto_blend, *args, out, observed):
         return None
     return out, observed
+
+
+def _slots(bank: Any) -> int:
+    """Rows that every per-slot array the kernel reads has."""
+    tensors = (bank.T_W_F, bank.shift, *(bank.params[k] for k in ("table", "w1", "b1", "w2", "b2")))
+    return min(int(t.shape[0]) for t in tensors)
 
 
 def _primes(bank: Any) -> np.ndarray:

@@ -174,6 +174,6 @@ class Handlers:
             "map_id": self.info.map_id,
             "profile": self.info.profile,
             "service_version": self.info.service_version,
-            "ready": self.engine.ready,
+            "ready": self.engine.running,
             "points_per_s": self._points.rate(),
         }

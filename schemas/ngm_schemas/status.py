@@ -30,8 +30,7 @@ class StatusReply(WireMessage):
     """Version of the service package."""
 
     ready: bool
-    """The service answers queries at full speed (map loaded, engine running, query kernels
-    compiled; the first start after an install compiles for ~15 s on a 2-core CPU)."""
+    """The service answers queries (map loaded, engine running)."""
 
     device: str = Field(max_length=64)
     """Compute device, e.g. ``"cuda:0"`` or ``"cpu"``."""

@@ -19,8 +19,7 @@ pytest.importorskip("numba")
 
 @pytest.fixture(scope="module", autouse=True)
 def compiled() -> None:
-    cpu_kernels.prepare(wait=True)
-    assert cpu_kernels.ready() is not None, "the kernels did not compile (see the log)"
+    assert cpu_kernels.prepare() is not None, "the kernels did not compile (see the log)"
 
 
 def query_points(bank, n: int, seed: int = 0) -> torch.Tensor:
@@ -79,6 +78,11 @@ def test_large_chunks_and_other_encodings_use_torch_path() -> None:
     bad = ids.numpy().copy()
     bad[0, 0] = bank.capacity
     assert cpu_kernels.blend_points(bank, few, bad, dist.numpy(), QueryConfig()) is None
+    # and inputs of mismatched shapes
+    ids, dist = ids.numpy(), dist.numpy()
+    assert cpu_kernels.blend_points(bank, few, ids[:, :0], dist[:, :0], QueryConfig()) is None
+    assert cpu_kernels.blend_points(bank, few, ids[:50], dist[:50], QueryConfig()) is None
+    assert cpu_kernels.blend_points(bank, few, ids, dist[:, :1], QueryConfig()) is None
 
 
 def test_removed_fields_and_growth_after_the_compile() -> None:
@@ -133,13 +137,18 @@ def test_brute_force_knn_edge_cases() -> None:
     assert rows.tolist() == [[-1, -1]]
 
 
-def test_mapper_switch_and_readiness() -> None:
+def test_mapper_switch_and_input_checks() -> None:
     from ngm_service.config import load_settings
+    from ngm_service.core.errors import InvalidInput
     from ngm_service.engine.mapper import Mapper
 
     settings = load_settings("cpu", device="cpu")
     mapper = Mapper.from_settings(settings)
-    assert mapper.index.kernels and mapper.queries_ready()
+    assert mapper.index.kernels and cpu_kernels.ready() is not None
+    with pytest.raises(InvalidInput, match="p_W: holds NaN"):
+        mapper.sdf(np.array([[0.0, np.nan, 0.0]], np.float32))
+    with pytest.raises(InvalidInput, match=r"p_W: expected \[N, 3\]"):
+        mapper.sdf(np.zeros((4, 2), np.float32))
     off = settings.model_copy(
         update={"queries": settings.queries.model_copy(update={"cpu_kernels": False})}
     )
@@ -181,8 +190,7 @@ def test_compile_failure_leaves_the_torch_path(
         raise RuntimeError("no LLVM today")
 
     monkeypatch.setattr(cpu_kernels, "_run_tiny", broken)
-    cpu_kernels.prepare(wait=True)
-    assert cpu_kernels.ready() is None and not cpu_kernels.compiling()
+    assert cpu_kernels.prepare() is None and cpu_kernels.ready() is None
     assert "no LLVM today" in caplog.text
     bank = make_bank("permutohedral", levels=12)
     p_W = query_points(bank, 300, seed=9)
