@@ -39,7 +39,7 @@ from typing import Any
 import numpy as np
 
 from ngm_service.bench.loop_runs import LoopScenario
-from ngm_service.bench.quality import TUNED_LOCKSTEP, _Progress, bench_runtime
+from ngm_service.bench.quality import TUNED_LOCKSTEP, _Progress
 
 
 def add_loop_parser(sub: Any) -> None:
@@ -152,11 +152,12 @@ def _marks(sc: LoopScenario, points: int) -> set[int]:
 def run_loop(args: argparse.Namespace) -> dict[str, Any]:
     """Run the benchmark described by parsed ``ngm-bench loop`` arguments; returns the record."""
     from ngm_service.bench import loop_runs as lr
+    from ngm_service.bench.speed import setup_profile
     from ngm_service.datasets import open_dataset
 
     log = _Progress(args.quiet)
     t_start = time.perf_counter()
-    settings, device = bench_runtime(args)
+    settings, device = setup_profile(args.profile, args.config, args.device, args.seed)
     ds = open_dataset(args.scene)
     if ds.gt_mesh_path is None:
         raise ValueError(f"{args.scene!r} has no ground-truth mesh to evaluate against")

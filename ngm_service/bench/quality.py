@@ -180,28 +180,6 @@ def evaluate_on_dataset(
     )
 
 
-def bench_runtime(args: argparse.Namespace) -> tuple[Any, Any]:
-    """Settings (``--profile``, ``--config``, ``--seed``, ``--device``) and the chosen torch
-    device, with the process set up for them (torch threads, glibc heap tuning on CPU)."""
-    import torch
-
-    from ngm_service.config import load_settings
-    from ngm_service.core.device import choose_device
-
-    overrides: dict[str, Any] = {"seed": args.seed}
-    if args.device:
-        overrides["device"] = args.device
-    settings = load_settings(args.profile, args.config, **overrides)
-    if settings.torch_threads:
-        torch.set_num_threads(settings.torch_threads)
-    device = choose_device(settings.device)
-    if device.type == "cpu":
-        from ngm_service.training.allocator import tune_glibc_malloc
-
-        tune_glibc_malloc()
-    return settings, device
-
-
 def run_quality(args: argparse.Namespace) -> dict[str, Any]:
     """Run the benchmark described by parsed ``ngm-bench quality`` arguments.
 
@@ -210,12 +188,13 @@ def run_quality(args: argparse.Namespace) -> dict[str, Any]:
     """
     import torch
 
+    from ngm_service.bench.speed import setup_profile
     from ngm_service.datasets import open_dataset
     from ngm_service.engine.mapper import Mapper
 
     log = _Progress(args.quiet)
     t_start = time.perf_counter()
-    settings, device = bench_runtime(args)
+    settings, device = setup_profile(args.profile, args.config, args.device, args.seed)
     ds = open_dataset(args.scene)
     n_frames = len(ds) if args.max_frames is None else min(len(ds), args.max_frames)
     tuned_every, tuned_iters = TUNED_LOCKSTEP.get(args.profile, (None, None))
