@@ -164,10 +164,13 @@ def knn(
     return rows, dist
 
 
-def supports(bank: Any) -> bool:
-    """Whether the blend kernel can evaluate this bank (CPU, permutohedral encoding)."""
+def applies(bank: Any, n_points: int) -> bool:
+    """Whether :func:`blend_points` evaluates ``n_points`` points of this bank: compiled, at
+    most ``MAX_POINTS`` points, a CPU bank with the permutohedral encoding."""
     from ngm_service.map.encoding_permuto import PermutohedralEncoding
 
+    if n_points > MAX_POINTS or ready() is None:
+        return False
     # anything else that answers ``infer_pairs`` (e.g. an analytic stand-in) has no tables
     encoding = getattr(bank, "encoding", None)
     return bank.device.type == "cpu" and isinstance(encoding, PermutohedralEncoding)
@@ -177,7 +180,7 @@ def blend_points(
     bank: Any, p_W: np.ndarray, ids: np.ndarray, dist: np.ndarray, cfg: Any
 ) -> tuple[np.ndarray, np.ndarray] | None:
     """Blended raw ``(r, g, b, s)`` and the observed mask at points, or None where the torch
-    path serves (more than ``MAX_POINTS`` points, not compiled, not :func:`supports`).
+    path serves (not :func:`applies`, or inputs the kernel must not read).
 
     Args:
         bank: The field bank.
@@ -186,11 +189,11 @@ def blend_points(
         cfg: ``QueryConfig`` (distance factor and skip weight).
     """
     n = p_W.shape[0]
-    if n > MAX_POINTS or not supports(bank):
+    if not applies(bank, n):
         return None
     nk = ready()
     ids, dist = _arg(ids, np.int64), _arg(dist, np.float32)
-    if nk is None or ids.ndim != 2 or ids.shape[1] < 1 or ids.shape != dist.shape:
+    if ids.ndim != 2 or ids.shape[1] < 1 or ids.shape != dist.shape:
         return None
     if p_W.shape != (n, 3):
         return None

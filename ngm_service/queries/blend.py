@@ -72,6 +72,11 @@ def skip_distance_m(cfg: QueryConfig) -> float:
     return math.log(1.0 / cfg.skip_weight) / cfg.distance_factor
 
 
+def search_radius_m(bank: Any, cfg: QueryConfig) -> float:
+    """Neighbours farther than this get no weight: r + :func:`skip_distance_m`."""
+    return float(bank.radius_m) + skip_distance_m(cfg)
+
+
 def find_pairs(bank: Any, index: FieldIndex, p_W: torch.Tensor, cfg: QueryConfig) -> Pairs:
     """Neighbour search and blending weights (no autograd).
 
@@ -85,7 +90,7 @@ def find_pairs(bank: Any, index: FieldIndex, p_W: torch.Tensor, cfg: QueryConfig
         The pairs to evaluate.
     """
     radius_m = float(bank.radius_m)
-    ids_t, dist_t = index.knn(p_W, cfg.knn, max_distance_m=radius_m + skip_distance_m(cfg))
+    ids_t, dist_t = index.knn(p_W, cfg.knn, max_distance_m=search_radius_m(bank, cfg))
     ids, dist = ids_t.numpy(), dist_t.numpy()
     observed = dist[:, 0] < radius_m
     with np.errstate(invalid="ignore"):
@@ -193,16 +198,10 @@ def _blend_kernel(
 ) -> Blended | None:
     """:func:`blend` of one chunk by the numba kernel (``map.cpu_kernels``), None where it
     does not apply (GPU, other encodings, not compiled yet, ``cfg.cpu_kernels`` off)."""
-    if (
-        not cfg.cpu_kernels
-        or p_W.shape[0] > cpu_kernels.MAX_POINTS
-        or not cpu_kernels.supports(bank)
-        or cpu_kernels.ready() is None
-    ):
-        return None
+    if not cfg.cpu_kernels or not cpu_kernels.applies(bank, p_W.shape[0]):
+        return None  # (before the neighbour search, which the torch path would repeat)
     pts = p_W.numpy()
-    max_distance_m = float(bank.radius_m) + skip_distance_m(cfg)
-    ids, dist = index.knn(pts, cfg.knn, max_distance_m=max_distance_m)
+    ids, dist = index.knn(pts, cfg.knn, max_distance_m=search_radius_m(bank, cfg))
     done = cpu_kernels.blend_points(bank, pts, ids.numpy(), dist.numpy(), cfg)
     if done is None:
         return None
