@@ -35,6 +35,8 @@ from ngm_service.map.config import MapConfig
 from ngm_service.map.field_bank import FieldBank
 from ngm_service.map.instantiation import add_planned_fields, plan_fields
 from ngm_service.map.neighbours import FieldIndex
+from ngm_service.map.prior_fusion import fuse_into_bank
+from ngm_service.map.prior_upkeep import StoredView, refuse_slot, stale_slots
 from ngm_service.queries.config import QueryConfig
 from ngm_service.queries.mesh import MeshCache, extract_mesh_steps
 from ngm_service.queries.render import render_view
@@ -128,6 +130,7 @@ class Mapper:
         self.map_version = 0
         self.last_graph_seq: int | None = None
         self.iterations = 0
+        self._prior_stale: dict[int, None] = {}  # an ordered set of slots
         self._warm = False
 
     def _uses_cpu_kernels(self) -> bool:
@@ -180,7 +183,8 @@ class Mapper:
         observed = observed_fields(self.bank, T_W_C, depth, it).cpu()
         with self._guard():
             self._observed = observed
-            self.mesh_cache.mark_dirty(np.concatenate([new_ids.cpu().numpy(), observed]))
+            fused = fuse_into_bank(self.bank, kid, T_W_C, it, depth, kf.rgb)
+            self.mesh_cache.mark_dirty(np.concatenate([new_ids.cpu().numpy(), observed, fused]))
             self._last_camera = (it, depth)
             self.map_version += 1
         return IngestResult(kid, tuple(int(i) for i in new_ids.tolist()), False)
@@ -201,10 +205,61 @@ class Mapper:
         for k in removed:
             self.store.remove(k)
         moved_ids = moved.cpu().tolist()
+        self._mark_prior_stale(removed)
         self.mesh_cache.dirty.update(moved_ids)
         self.last_graph_seq = seq
         self.map_version += 1
         return GraphResult(seq, tuple(moved_ids), False, time.perf_counter() - t0)
+
+    def _mark_prior_stale(self, removed: set[int]) -> None:
+        """Queue the fields whose prior holds data that no longer fits the graph (moved
+        relative to the field, or from a removed keyframe) for re-fusion."""
+        prior = self.bank.prior
+        if prior is None:
+            return
+        stale = [s for k in removed for s in prior.forget_keyframe(k)]
+        poses = {k: self.anchors.keyframe_pose(k) for k in self.anchors.keyframe_ids()}
+        stale += stale_slots(prior, self.bank.T_W_F, poses, self.map_cfg.prior.refuse_tolerance_m)
+        self._prior_stale.update(dict.fromkeys(stale))
+
+    @property
+    def prior_stale(self) -> int:
+        """Fields whose prior waits to be fused again (:meth:`maintain_prior`)."""
+        return len(self._prior_stale)
+
+    def maintain_prior(self, max_fields: int = 1) -> int:
+        """Fuse up to ``max_fields`` stale fields again from their contributors at the current
+        poses (``map.prior_upkeep``); returns how many were fused."""
+        done = 0
+        while self._prior_stale and done < max_fields:
+            slot = next(iter(self._prior_stale))
+            del self._prior_stale[slot]
+            if not bool(self.bank.alive[slot]):
+                continue
+            cfg = self.map_cfg
+            with self._guard():
+                refuse_slot(
+                    self.bank.prior, slot, self.bank.T_W_F, self._stored_view,
+                    self.bank.truncation_m, (cfg.min_depth_m, cfg.max_depth_m),
+                )  # fmt: skip
+                self.mesh_cache.mark_dirty([slot])
+                self.map_version += 1
+            done += 1
+        return done
+
+    def _stored_view(self, keyframe_id: int) -> StoredView | None:
+        """A stored keyframe at its current pose, for re-fusion (None once removed)."""
+        if keyframe_id not in self.store:
+            return None
+        slot = torch.tensor([self.store.slot(keyframe_id)])
+        fx, fy, cx, cy = (float(v) for v in self.store.intrinsics(slot)[0])
+        H, W = self.store.image_hw
+        return StoredView(
+            self.store.pose(keyframe_id),
+            Intrinsics(fx, fy, cx, cy, W, H),
+            self.store.depth_image(keyframe_id),
+            self.store.rgb_image(keyframe_id),
+        )
 
     def set_frame_pose(self, T_W_C: np.ndarray, timestamp_s: float) -> None:
         """Tracking pose of the current frame: fields in its view are sampled preferentially.
@@ -281,7 +336,10 @@ class Mapper:
             voxel_size_m=voxel_size_m,
             bounds=box,
             cache=self.mesh_cache,
-            seen_fn=self._seen if self.query_cfg.mesh_cull_unseen else None,
+            # with the prior, coverage already marks unobserved space (no surface there)
+            seen_fn=self._seen
+            if self.query_cfg.mesh_cull_unseen and self.bank.prior is None
+            else None,
         )
 
     def _seen(self, p_W: torch.Tensor, margin_m: float) -> torch.Tensor:

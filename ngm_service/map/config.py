@@ -38,6 +38,30 @@ class EncodingConfig(BaseModel):
     """CPU only: gather/scatter each feature channel in its own Python thread."""
 
 
+class PriorConfig(BaseModel):
+    """Explicit SDF prior per field: a dense TSDF grid fused from depth in the field's frame.
+
+    With the prior on, a field's output is ``prior + network``: the grid answers geometry and
+    colour from the first keyframe that sees the field, and the network (zero at start) learns
+    the residual. The grid lives in the field's own frame, so it moves with the anchor like
+    the network does. Off in the ``paper`` profile (the paper's method)."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid", use_attribute_docstrings=True)
+
+    enabled: bool = False
+    """Fuse depth into a per-field TSDF grid and add it to the network's output."""
+    voxel_size_m: float = Field(0.032, gt=0.005, le=0.5)
+    """Largest spacing of the grid points, metres; the grid spans the field's cube
+    [-r, r]^3 with ceil(2 r / voxel) + 1 points per axis."""
+    max_weight: int = Field(64, ge=1, le=255)
+    """Cap of the per-voxel observation count (the running average then forgets slowly)."""
+    color: bool = True
+    """Also fuse colour (near the surface) and add it to the network's colour."""
+    refuse_tolerance_m: float = Field(0.01, gt=0)
+    """A field whose contributing keyframes moved relative to its parent by more than this
+    (at the field's rim) after a graph update is fused again from them at their new poses."""
+
+
 class MapConfig(BaseModel):
     """The neural graph map: field geometry, MLP and anchoring."""
 
@@ -53,6 +77,8 @@ class MapConfig(BaseModel):
     """Width of the hidden layer of each field's MLP."""
     encoding: EncodingConfig = EncodingConfig()
     """Hash encoding of each field."""
+    prior: PriorConfig = PriorConfig()
+    """Explicit TSDF prior per field (off = the paper's network-only fields)."""
     parent_rule: Literal["closest", "creator"] = "closest"
     """Anchor of a field: the closest observing keyframe (paper) or the creating one (code)."""
     initial_capacity: int = Field(32, ge=1)

@@ -115,7 +115,8 @@ def _run_tiny(nk: ModuleType) -> None:
         p_W, ids, dist, T_W_F, np.zeros((cap, L, 3), f32), np.ones((L, 3), f32),
         np.zeros(cap * C * L * T, f32), np.zeros((cap, H, L * C), f32), np.zeros((cap, H), f32),
         np.zeros((cap, 4, H), f32), np.zeros((cap, 4), f32), f32(1.0), f32(0.5), f32(10.0),
-        f32(1e-3), T, np.array([1, 2, 3], np.int64), np.zeros((1, 4), f32), np.zeros(1, np.bool_),
+        f32(1e-3), T, np.array([1, 2, 3], np.int64), *_no_prior(), np.zeros((1, 4), f32),
+        np.zeros(1, np.bool_),
     )  # fmt: skip
 
 
@@ -164,12 +165,15 @@ def knn(
     return rows, dist
 
 
-def applies(bank: Any, n_points: int) -> bool:
+def applies(bank: Any, n_points: int, with_net: bool = True) -> bool:
     """Whether :func:`blend_points` evaluates ``n_points`` points of this bank: compiled, at
-    most ``MAX_POINTS`` points, a CPU bank with the permutohedral encoding."""
+    most ``MAX_POINTS`` points (any number for the prior alone, which has no faster path), a
+    CPU bank with the permutohedral encoding."""
     from ngm_service.map.encoding_permuto import PermutohedralEncoding
 
-    if n_points > MAX_POINTS or ready() is None:
+    if (with_net and n_points > MAX_POINTS) or ready() is None:
+        return False
+    if not with_net and getattr(bank, "prior", None) is None:
         return False
     # anything else that answers ``infer_pairs`` (e.g. an analytic stand-in) has no tables
     encoding = getattr(bank, "encoding", None)
@@ -177,7 +181,7 @@ def applies(bank: Any, n_points: int) -> bool:
 
 
 def blend_points(
-    bank: Any, p_W: np.ndarray, ids: np.ndarray, dist: np.ndarray, cfg: Any
+    bank: Any, p_W: np.ndarray, ids: np.ndarray, dist: np.ndarray, cfg: Any, with_net: bool = True
 ) -> tuple[np.ndarray, np.ndarray] | None:
     """Blended raw ``(r, g, b, s)`` and the observed mask at points, or None where the torch
     path serves (not :func:`applies`, or inputs the kernel must not read).
@@ -187,9 +191,10 @@ def blend_points(
         p_W: float32 ``[N, 3]`` points, world frame.
         ids, dist: ``[N, k]`` nearest fields of each point (``FieldIndex.knn``).
         cfg: ``QueryConfig`` (distance factor and skip weight).
+        with_net: False blends the prior alone (``map.prior``).
     """
     n = p_W.shape[0]
-    if not applies(bank, n):
+    if not applies(bank, n, with_net):
         return None
     nk = ready()
     ids, dist = _arg(ids, np.int64), _arg(dist, np.float32)
@@ -207,15 +212,40 @@ def blend_points(
         np.float32(cfg.distance_factor), np.float32(cfg.skip_weight),
         int(bank.encoding.table_size), _primes(bank),
     )  # fmt: skip
-    args = (_arg(p_W, np.float32), ids, dist, *_bank_arrays(bank), *scalars)
+    prior = _prior_arrays(bank, with_net)
+    args = (_arg(p_W, np.float32), ids, dist, *_bank_arrays(bank), *scalars, *prior)
     if not _run("query kernel", nk.permuto_blend, *args, out, observed):
         return None
     return out, observed
 
 
+def _no_prior() -> tuple[Any, ...]:
+    """Prior arguments of the query kernel for a bank without prior."""
+    one = np.zeros(1, np.uint8)
+    return np.zeros(1, np.int16), one, one, one, 2, False, False, True
+
+
+def _prior_arrays(bank: Any, with_net: bool = True) -> tuple[Any, ...]:
+    """Flat zero-copy views of the bank's prior grids (``map.prior``) for the query kernel."""
+    prior = getattr(bank, "prior", None)
+    if prior is None:
+        return _no_prior()
+    flat = [t.numpy().reshape(-1) for t in (prior.tsdf, prior.weight)]
+    if prior.color:
+        flat += [prior.rgb.numpy().reshape(-1), prior.color_weight.numpy().reshape(-1)]
+    else:
+        flat += [np.zeros(1, np.uint8), np.zeros(1, np.uint8)]
+    return (*flat, int(prior.n), True, bool(prior.color), with_net)
+
+
 def _slots(bank: Any) -> int:
     """Rows that every per-slot array the kernel reads has."""
-    tensors = (bank.T_W_F, bank.shift, *(bank.params[k] for k in ("table", "w1", "b1", "w2", "b2")))
+    tensors = [bank.T_W_F, bank.shift, *(bank.params[k] for k in ("table", "w1", "b1", "w2", "b2"))]
+    prior = getattr(bank, "prior", None)
+    if prior is not None:
+        tensors += [prior.tsdf, prior.weight] + (
+            [prior.rgb, prior.color_weight] if prior.color else []
+        )
     return min(int(t.shape[0]) for t in tensors)
 
 

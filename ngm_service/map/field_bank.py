@@ -19,6 +19,7 @@ from ngm_service.core.errors import IncompatibleState
 from ngm_service.map import pair_inference
 from ngm_service.map.config import MapConfig
 from ngm_service.map.encoding import make_encoding
+from ngm_service.map.prior import FieldPrior
 
 PARAM_NAMES = ("table", "w1", "b1", "w2", "b2")
 OUT_DIM = 4
@@ -41,6 +42,8 @@ class FieldBank:
         params: name -> ``[C, ...]`` parameters (``PARAM_NAMES``).
         moments: name -> ``(exp_avg, exp_avg_sq)``, like ``params``.
         shift: ``[C, L, 3]`` per-field random lattice shifts (not trained).
+        prior: The explicit TSDF prior grids (``map.prior``), None when off; outputs are then
+            prior + network, and the network's output layer starts at zero.
     """
 
     def __init__(self, cfg: MapConfig, device: torch.device | str = "cpu", seed: int = 0):
@@ -62,6 +65,9 @@ class FieldBank:
         self.shift = torch.zeros(0, self.encoding.levels, 3, device=self.device)
         self.params = {k: torch.zeros((0, *s), device=self.device) for k, s in self._shapes()}
         self.moments = {k: (v.clone(), v.clone()) for k, v in self.params.items()}
+        self.prior = (
+            FieldPrior(cfg.prior, self.radius_m, self.device) if cfg.prior.enabled else None
+        )
         self._grow(cfg.initial_capacity)
 
     # ----------------------------------------------------------------------------- layout
@@ -95,6 +101,8 @@ class FieldBank:
         self.shift = pad(self.shift)
         self.params = {k: pad(v) for k, v in self.params.items()}
         self.moments = {k: (pad(m), pad(v)) for k, (m, v) in self.moments.items()}
+        if self.prior is not None:
+            self.prior.grow(capacity)
         self.capacity = capacity
 
     def _init_rows(self, n: int) -> dict[str, Tensor]:
@@ -108,6 +116,9 @@ class FieldBank:
             shape_w = dict(self._shapes())[w]
             out[w] = (torch.rand(n, *shape_w, generator=g) * 2 - 1) * bound
             out[b] = (torch.rand(n, shape_w[0], generator=g) * 2 - 1) * bound
+        if self.prior is not None:  # a residual on the prior: zero at start
+            out["w2"].zero_()
+            out["b2"].zero_()
         return out
 
     # ------------------------------------------------------------------------- fields
@@ -146,6 +157,8 @@ class FieldBank:
             self.moments[k][0][ids] = 0
             self.moments[k][1][ids] = 0
         self.shift[ids] = self.encoding.shift_init(n, self._gen).to(self.device)
+        if self.prior is not None:
+            self.prior.clear(ids)
         T = torch.eye(4, device=self.device).repeat(n, 1, 1)
         T[:, :3, 3] = centers_W.to(self.device)
         self.T_W_F[ids] = T
@@ -196,7 +209,8 @@ class FieldBank:
         params: dict[str, Tensor] | None = None,
         *,
         compile_new_shapes: bool = True,
-    ) -> Tensor:
+        with_coverage: bool = False,
+    ) -> Tensor | tuple[Tensor, Tensor]:
         """Raw outputs ``(r, g, b, s)`` of fields ``field_ids [B]`` at ``p_W [B, N, 3]``.
 
         Args:
@@ -206,9 +220,10 @@ class FieldBank:
                 ``field_ids``; None evaluates the bank's own rows.
             compile_new_shapes: With compile on, a new (B, N) may trigger a cold compile
                 (seconds); False runs such shapes eager.
+            with_coverage: Also return the prior's coverage ``[B, N]`` (ones without prior).
 
         Returns:
-            ``[B, N, 4]``.
+            ``[B, N, 4]`` (prior + network with the prior on), and the coverage if asked.
         """
         field_ids = torch.as_tensor(field_ids, dtype=torch.long, device=self.device)
         if params is None:
@@ -217,8 +232,13 @@ class FieldBank:
         shift = self.shift.index_select(0, field_ids)
         feat = self.encoding.encode(u, params["table"], shift, compile_new_shapes)
         h = torch.relu(torch.baddbmm(params["b1"][:, :, None], params["w1"], feat))
-        out = torch.baddbmm(params["b2"][:, :, None], params["w2"], h)  # [B, 4, N]
-        return out.transpose(1, 2)
+        out = torch.baddbmm(params["b2"][:, :, None], params["w2"], h).transpose(1, 2)
+        if self.prior is None:
+            return (out, torch.ones_like(out[..., 3])) if with_coverage else out
+        B, N = out.shape[:2]
+        s, rgb, cov = self.prior.sample(field_ids.repeat_interleave(N), u.reshape(-1, 3))
+        out = out + torch.cat([rgb, s[:, None]], dim=1).reshape(B, N, 4)
+        return (out, cov.reshape(B, N)) if with_coverage else out
 
     @torch.no_grad()
     def infer(self, field_ids: Tensor, p_W: Tensor, *, compile_new_shapes: bool = False) -> Tensor:
@@ -264,6 +284,7 @@ class FieldBank:
             "params": cpu,
             "moments": {k: (m.cpu(), v.cpu()) for k, (m, v) in self.moments.items()},
             "generator": self._gen.get_state(),
+            "prior": None if self.prior is None else self.prior.state_dict(),
         }
 
     def load_state_dict(self, d: dict) -> None:
@@ -274,6 +295,7 @@ class FieldBank:
                 give (e.g. another number of encoding levels); nothing is changed.
         """
         self._check_shapes(d)
+        self._check_prior(d)
         dev = self.device
         self.capacity = int(d["capacity"])
         self.version = int(d["version"])
@@ -285,6 +307,8 @@ class FieldBank:
             k: (m.to(dev).clone(), v.to(dev).clone()) for k, (m, v) in d["moments"].items()
         }
         self._gen.set_state(d["generator"])
+        if self.prior is not None:
+            self.prior.load_state_dict(d["prior"])
 
     def _check_shapes(self, d: dict) -> None:
         want = dict(self._shapes())
@@ -300,6 +324,15 @@ class FieldBank:
                 "settings it was written with (or use another data dir)"
             )
 
+    def _check_prior(self, d: dict) -> None:
+        stored = d.get("prior") is not None
+        if stored != (self.prior is not None):
+            raise IncompatibleState(
+                f"stored map was written with map.prior.enabled={stored}, the settings say "
+                f"{self.prior is not None}: with the prior the networks hold only a residual, so "
+                "the two cannot be mixed (set map.prior.enabled as it was, or use another data dir)"
+            )
+
     def memory_mb(self) -> float:
         """Allocated bytes of parameters, moments and per-slot buffers, MiB."""
         tensors = [
@@ -312,4 +345,5 @@ class FieldBank:
             self.iterations,
             self.serial,
         ]
-        return sum(t.numel() * t.element_size() for t in tensors) / 2**20
+        prior = 0 if self.prior is None else self.prior.memory_bytes()
+        return (sum(t.numel() * t.element_size() for t in tensors) + prior) / 2**20

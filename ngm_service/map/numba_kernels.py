@@ -19,6 +19,8 @@ from __future__ import annotations
 import numpy as np
 from numba import int64, njit, prange
 
+from ngm_service.map.numba_prior import prior_at
+
 _CHUNK = 32  # points per parallel work item (scratch buffers are allocated per item)
 _F32 = np.float32
 
@@ -130,29 +132,51 @@ def _mlp_add(w1, b1, w2, b2, feat, hid, weight, acc):
 
 
 @njit(inline="always")
-def _weights(dist, ids, n, radius, xi, skip, w):
-    """Blending weights of point n into ``w`` (as ``queries.blend.find_pairs``)."""
-    K = w.shape[0]
+def _raw_weights(dist, ids, n, xi, w):
+    """Unnormalised blending weights ``exp(-xi (d_k - d_1))`` of point n (0 where missing)."""
     d0 = dist[n, 0]
-    total = _F32(0.0)
+    for k in range(w.shape[0]):
+        w[k] = np.exp(-xi * (dist[n, k] - d0)) if ids[n, k] >= 0 else _F32(0.0)
+
+
+@njit(inline="always")
+def _normalise(w, skip):
+    """Normalise, drop weights below ``skip``, renormalise (as ``queries.blend.find_pairs``);
+    returns the total before normalising (0: no field votes)."""
+    K = w.shape[0]
+    raw = _F32(0.0)
     for k in range(K):
-        w[k] = np.exp(-xi * (dist[n, k] - d0))
-        total += w[k]
-    total = max(total, _F32(1e-30))
+        raw += w[k]
+    total = max(raw, _F32(1e-30))
     kept = _F32(0.0)
     for k in range(K):
         w[k] = w[k] / total
-        if w[k] < skip or ids[n, k] < 0:
+        if w[k] < skip:
             w[k] = _F32(0.0)
         kept += w[k]
     kept = max(kept, _F32(1e-30))
     for k in range(K):
         w[k] = w[k] / kept
+    return raw
+
+
+@njit(inline="always")
+def _unit_cube(p_W, n, T_W_F, f, inv_2r, u, k):
+    """``u[k] = R^T (p - t) / (2 r) + 1/2`` of point n in field f."""
+    d0 = p_W[n, 0] - T_W_F[f, 0, 3]
+    d1 = p_W[n, 1] - T_W_F[f, 1, 3]
+    d2 = p_W[n, 2] - T_W_F[f, 2, 3]
+    R = T_W_F[f]
+    u[k, 0] = (R[0, 0] * d0 + R[1, 0] * d1 + R[2, 0] * d2) * inv_2r + _F32(0.5)
+    u[k, 1] = (R[0, 1] * d0 + R[1, 1] * d1 + R[2, 1] * d2) * inv_2r + _F32(0.5)
+    u[k, 2] = (R[0, 2] * d0 + R[1, 2] * d1 + R[2, 2] * d2) * inv_2r + _F32(0.5)
 
 
 @njit(parallel=True, nogil=True, boundscheck=False, cache=True)
 def permuto_blend(p_W, ids, dist, T_W_F, shift, sf, table, w1, b1, w2, b2,
-                  radius, inv_2r, xi, skip, table_size, primes, out, observed):  # fmt: skip
+                  radius, inv_2r, xi, skip, table_size, primes,
+                  ptsdf, pweight, prgb, pcweight, pn, use_prior, use_color, with_net,
+                  out, observed):  # fmt: skip
     """Blended raw outputs ``(r, g, b, s)`` at N points; 1 where no field covers the point.
 
     Args:
@@ -164,6 +188,9 @@ def permuto_blend(p_W, ids, dist, T_W_F, shift, sf, table, w1, b1, w2, b2,
         radius, inv_2r, xi, skip: float32 field radius r, 1 / (2 r) (rounded once, as the
             torch path does), distance factor, skip weight.
         table_size: T; primes: int64 ``[3]`` hash factors already reduced mod T.
+        ptsdf, pweight, prgb, pcweight, pn: the prior grids (``map.prior``, flat) and their
+            points per axis; use_prior: add the prior and weigh by its coverage;
+            use_color: the prior has colour; with_net: False evaluates the prior alone.
         out: float32 ``[N, 4]`` written; observed: bool ``[N]`` written.
     """
     N, K = ids.shape
@@ -177,6 +204,8 @@ def permuto_blend(p_W, ids, dist, T_W_F, shift, sf, table, w1, b1, w2, b2,
         hid = np.empty(H, np.float32)
         acc = np.empty(4, np.float32)
         w = np.empty(K, np.float32)
+        u = np.empty((K, 3), np.float32)
+        pv = np.empty((K, 4), np.float32)
         rows = np.empty(4 * L, np.int64)
         wts = np.empty(4 * L, np.float32)
         for n in range(item * _CHUNK, min(N, (item + 1) * _CHUNK)):
@@ -184,25 +213,33 @@ def permuto_blend(p_W, ids, dist, T_W_F, shift, sf, table, w1, b1, w2, b2,
             if not observed[n]:
                 out[n, :] = _F32(1.0)
                 continue
-            _weights(dist, ids, n, radius, xi, skip, w)
+            _raw_weights(dist, ids, n, xi, w)
+            for k in range(K):
+                if w[k] > 0:
+                    _unit_cube(p_W, n, T_W_F, ids[n, k], inv_2r, u, k)
+                    if use_prior:
+                        w[k] *= prior_at(u[k, 0], u[k, 1], u[k, 2], ids[n, k], pn, ptsdf,
+                                         pweight, prgb, pcweight, use_color, pv[k])  # fmt: skip
+            if not _normalise(w, skip) > 0:
+                observed[n] = False
+                out[n, :] = _F32(1.0)
+                continue
             acc[:] = _F32(0.0)
             for k in range(K):
                 if w[k] <= 0:
                     continue
                 f = ids[n, k]
-                d0 = p_W[n, 0] - T_W_F[f, 0, 3]
-                d1 = p_W[n, 1] - T_W_F[f, 1, 3]
-                d2 = p_W[n, 2] - T_W_F[f, 2, 3]
-                R = T_W_F[f]
-                u0 = (R[0, 0] * d0 + R[1, 0] * d1 + R[2, 0] * d2) * inv_2r + _F32(0.5)
-                u1 = (R[0, 1] * d0 + R[1, 1] * d1 + R[2, 1] * d2) * inv_2r + _F32(0.5)
-                u2 = (R[0, 2] * d0 + R[1, 2] * d1 + R[2, 2] * d2) * inv_2r + _F32(0.5)
-                for lvl in range(L):
-                    lo = f * C * stride + lvl * table_size
-                    sh, sfl = shift[f, lvl], sf[lvl]
-                    _level_rows(u0, u1, u2, sh, sfl, lo, mask, primes, rows, wts, 4 * lvl)
-                _gather(table, rows, wts, L, C, stride, feat)
-                _mlp_add(w1[f], b1[f], w2[f], b2[f], feat, hid, w[k], acc)
+                if with_net:
+                    for lvl in range(L):
+                        lo = f * C * stride + lvl * table_size
+                        sh, sfl = shift[f, lvl], sf[lvl]
+                        _level_rows(u[k, 0], u[k, 1], u[k, 2], sh, sfl, lo, mask, primes,
+                                    rows, wts, 4 * lvl)  # fmt: skip
+                    _gather(table, rows, wts, L, C, stride, feat)
+                    _mlp_add(w1[f], b1[f], w2[f], b2[f], feat, hid, w[k], acc)
+                if use_prior:
+                    for j in range(4):
+                        acc[j] += w[k] * pv[k, j]
             out[n, :] = acc
 
 

@@ -161,7 +161,26 @@ def infer_pairs(bank: FieldBank, field: Tensor, p_W: Tensor, *, allow_new: bool 
     feat = encode_pairs(bank, field_s, p_W[order], allow_new)
     out = torch.empty((field.shape[0], 4), device=p_W.device)
     out[order] = mlp_pairs(bank, field_s, feat)
+    if bank.prior is not None:
+        s, rgb, _cov = bank.prior.sample(field, unit_cube_pairs(bank, field, p_W))
+        out += torch.cat([rgb, s[:, None]], dim=1)
     return out
+
+
+def unit_cube_pairs(bank: FieldBank, field: Tensor, p_W: Tensor) -> Tensor:
+    """``[P, 3]`` unit-cube coordinates ``R^T (p - t) / (2 r) + 1/2`` of pairs."""
+    T = bank.T_W_F.index_select(0, field)
+    p_F = torch.einsum("pji,pj->pi", T[:, :3, :3], p_W - T[:, :3, 3])
+    return p_F * (0.5 / bank.radius_m) + 0.5
+
+
+def prior_coverage(bank: FieldBank, field: Tensor, p_W: Tensor) -> Tensor:
+    """``[P]`` coverage of field ``field[i]``'s prior at ``p_W[i]`` (ones without prior)."""
+    if getattr(bank, "prior", None) is None or field.shape[0] == 0:
+        return p_W.new_ones(field.shape[0])
+    field = field.to(bank.device, torch.long)
+    u = unit_cube_pairs(bank, field, p_W.to(bank.device, torch.float32))
+    return bank.prior.sample(field, u)[2]
 
 
 def warm_up_pairs(bank: FieldBank, wait: bool) -> None:
@@ -185,3 +204,12 @@ def warm_up_pairs(bank: FieldBank, wait: bool) -> None:
 def bucket_count(n_pairs: int) -> int:
     """Encoding calls of ``n_pairs`` pairs (for docs and tests)."""
     return max(1, len(bucket_chunks(n_pairs)))
+
+
+def prior_pairs(bank: FieldBank, field: Tensor, p_W: Tensor) -> Tensor:
+    """``[P, 4]`` prior alone ``(r, g, b, s)`` of field ``field[i]`` at ``p_W[i]``."""
+    if field.shape[0] == 0:
+        return p_W.new_zeros((0, 4))
+    field = field.to(bank.device, torch.long)
+    s, rgb, _cov = bank.prior.sample(field, unit_cube_pairs(bank, field, p_W.to(bank.device)))
+    return torch.cat([rgb, s[:, None]], dim=1)

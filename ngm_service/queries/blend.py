@@ -23,6 +23,7 @@ import torch
 
 from ngm_service.map import cpu_kernels
 from ngm_service.map.neighbours import FieldIndex
+from ngm_service.map.pair_inference import prior_coverage, prior_pairs
 from ngm_service.queries.config import QueryConfig
 
 SKIP_WEIGHT = 1e-3
@@ -96,6 +97,8 @@ def find_pairs(bank: Any, index: FieldIndex, p_W: torch.Tensor, cfg: QueryConfig
     with np.errstate(invalid="ignore"):
         gap = np.where(observed[:, None], dist - dist[:, :1], np.inf)
     weight = np.exp(-cfg.distance_factor * gap)  # softmax up to the common factor
+    if getattr(bank, "prior", None) is not None:
+        weight, observed = _weigh_by_coverage(bank, p_W, ids, weight, observed)
     weight /= np.maximum(weight.sum(1, keepdims=True), 1e-30)
     weight[(weight < cfg.skip_weight) | (ids < 0)] = 0.0
     weight /= np.maximum(weight.sum(1, keepdims=True), 1e-30)
@@ -108,6 +111,22 @@ def find_pairs(bank: Any, index: FieldIndex, p_W: torch.Tensor, cfg: QueryConfig
         torch.from_numpy(weight[keep].astype(np.float32)).to(dev),
         torch.from_numpy(observed).to(dev),
     )
+
+
+def _weigh_by_coverage(
+    bank: Any, p_W: torch.Tensor, ids: np.ndarray, weight: np.ndarray, observed: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """Blending weights times each field's prior coverage at the point (a field that has not
+    seen a point does not vote there); a point no field has seen is unobserved."""
+    rows, cols = np.nonzero((weight > 0) & (ids >= 0) & observed[:, None])
+    cov = prior_coverage(
+        bank,
+        torch.from_numpy(ids[rows, cols]).to(bank.device),
+        p_W[torch.from_numpy(rows).to(p_W.device)],
+    )
+    out = np.zeros_like(weight)
+    out[rows, cols] = weight[rows, cols] * cov.cpu().numpy()
+    return out, observed & (out.sum(1) > 0)
 
 
 def _row_length(counts: np.ndarray) -> int:
@@ -150,6 +169,7 @@ def evaluate_pairs(
     field: torch.Tensor,
     p_W: torch.Tensor,
     max_points_per_call: int,
+    channels: int = 4,
 ) -> torch.Tensor:
     """Evaluate f_field(p) for P pairs by sorting by field and padding to equal rows.
 
@@ -158,12 +178,13 @@ def evaluate_pairs(
         field: int64 [P] field id of each pair.
         p_W: [P, 3] point of each pair (may require grad).
         max_points_per_call: Bound of B * N per call (memory).
+        channels: Outputs per point of ``fn``.
 
     Returns:
-        [P, 4] raw outputs in pair order.
+        [P, channels] raw outputs in pair order.
     """
     if field.shape[0] == 0:
-        return p_W.new_zeros((0, 4))
+        return p_W.new_zeros((0, channels))
     order, row, col, row_field, n = pair_layout(field.cpu().numpy())
     dev = p_W.device
     row_field_t = torch.from_numpy(row_field).to(dev)
@@ -177,7 +198,7 @@ def evaluate_pairs(
     buf = p_W.new_zeros((n_rows * n, 3)).index_copy(0, slot_t, p_W).reshape(-1, n, 3)
     outs = [fn(row_field_t[i : i + step], buf[i : i + step]) for i in range(0, n_rows, step)]
     out = outs[0] if len(outs) == 1 else torch.cat(outs)
-    return out.reshape(-1, 4)[slot_t]
+    return out.reshape(-1, channels)[slot_t]
 
 
 def blend_pairs(
@@ -194,15 +215,21 @@ def blend_pairs(
 
 
 def _blend_kernel(
-    bank: Any, index: FieldIndex, p_W: torch.Tensor, cfg: QueryConfig, with_color: bool
+    bank: Any,
+    index: FieldIndex,
+    p_W: torch.Tensor,
+    cfg: QueryConfig,
+    with_color: bool,
+    prior_only: bool = False,
 ) -> Blended | None:
     """:func:`blend` of one chunk by the numba kernel (``map.cpu_kernels``), None where it
     does not apply (GPU, other encodings, not compiled yet, ``cfg.cpu_kernels`` off)."""
-    if not cfg.cpu_kernels or not cpu_kernels.applies(bank, p_W.shape[0]):
+    with_net = not prior_only
+    if not cfg.cpu_kernels or not cpu_kernels.applies(bank, p_W.shape[0], with_net):
         return None  # (before the neighbour search, which the torch path would repeat)
     pts = p_W.numpy()
     ids, dist = index.knn(pts, cfg.knn, max_distance_m=search_radius_m(bank, cfg))
-    done = cpu_kernels.blend_points(bank, pts, ids.numpy(), dist.numpy(), cfg)
+    done = cpu_kernels.blend_points(bank, pts, ids.numpy(), dist.numpy(), cfg, with_net)
     if done is None:
         return None
     out = torch.from_numpy(done[0])
@@ -210,7 +237,12 @@ def _blend_kernel(
 
 
 def blend(
-    bank: Any, index: FieldIndex, p_W: torch.Tensor, cfg: QueryConfig, with_color: bool = False
+    bank: Any,
+    index: FieldIndex,
+    p_W: torch.Tensor,
+    cfg: QueryConfig,
+    with_color: bool = False,
+    prior_only: bool = False,
 ) -> Blended:
     """Blended raw outputs at points, without autograd, chunked by ``cfg.chunk_points``.
 
@@ -220,6 +252,8 @@ def blend(
         p_W: [n, 3] float32 points, world frame (any device).
         cfg: Query settings.
         with_color: Also blend the colour.
+        prior_only: Blend the fields' priors alone, without their networks (a bank with
+            ``prior``; the mesh's surface search).
 
     Returns:
         The blended outputs on the bank's device.
@@ -229,10 +263,13 @@ def blend(
     with torch.no_grad():
         for start in range(0, p_W.shape[0], cfg.chunk_points):
             chunk = p_W[start : start + cfg.chunk_points]
-            part = _blend_kernel(bank, index, chunk, cfg, with_color)
+            part = _blend_kernel(bank, index, chunk, cfg, with_color, prior_only)
             if part is None:
                 pairs = find_pairs(bank, index, chunk, cfg)
-                vals = bank.infer_pairs(pairs.field, chunk[pairs.point])
+                if prior_only:
+                    vals = prior_pairs(bank, pairs.field, chunk[pairs.point])
+                else:
+                    vals = bank.infer_pairs(pairs.field, chunk[pairs.point])
                 part = blend_pairs(chunk.shape[0], pairs, vals, pairs.weight, with_color)
             parts.append(part)
     if not parts:

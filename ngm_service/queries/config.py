@@ -37,6 +37,10 @@ class QueryConfig(BaseModel):
     mesh_cull_unseen: bool = True
     """Mesh only space some keyframe has seen (in front of its depth + tau); unobserved space
     behind walls is unconstrained and would hold spurious surfaces."""
+    mesh_prior_first: bool = True
+    """With the map's prior on (``map.prior``): find and march the surface on the prior alone
+    (cheap), then move every vertex onto the zero set of prior + network by one Newton step
+    along the prior's gradient. False marches prior + network everywhere (slower)."""
     mesh_skip_weight: float = Field(1e-3, ge=0, lt=0.5)
     """``skip_weight`` used while meshing (larger = fewer second-field evaluations)."""
     mesh_band_factor: float = Field(1.25, ge=1.0)

@@ -23,6 +23,7 @@ from ngm_service.map.neighbours import FieldIndex
 from ngm_service.queries import mesh_blocks as mb
 from ngm_service.queries.blend import blend, skip_distance_m
 from ngm_service.queries.config import QueryConfig
+from ngm_service.queries.mesh_prior import prior_surface_blocks
 from ngm_service.queries.mesh_weld import Block, crop, finish_blocks, march, weld
 
 SeenFn = Callable[[torch.Tensor, float], torch.Tensor]
@@ -68,9 +69,10 @@ class MeshCache:
 
 
 def mesh_field_ids(bank: Any, min_iterations: int) -> torch.Tensor:
-    """Alive fields trained at least ``min_iterations`` steps."""
+    """Alive fields trained at least ``min_iterations`` steps (all of them with the prior,
+    which gives a field its geometry from the first keyframe)."""
     ids = bank.alive_ids().long()
-    if min_iterations > 0:
+    if min_iterations > 0 and getattr(bank, "prior", None) is None:
         ids = ids[bank.iterations[ids.to(bank.iterations.device)].cpu() >= min_iterations]
     return ids.cpu()
 
@@ -131,6 +133,7 @@ def extract_mesh_steps(
     cache = cache if cache is not None else MeshCache()
     box = None if bounds is None else np.asarray(bounds, np.float64).reshape(2, 3)
     cfg = cfg.model_copy(update={"skip_weight": cfg.mesh_skip_weight})
+    prior_first = cfg.mesh_prior_first and getattr(bank, "prior", None) is not None
     grid = mb.make_grid(
         voxel, cfg.mesh_block_cells, cfg.mesh_coarse_factor, bank.truncation_m, cfg.mesh_band_factor
     )
@@ -138,7 +141,10 @@ def extract_mesh_steps(
         bank, mesh_field_ids(bank, cfg.mesh_min_iterations), kernels=cfg.cpu_kernels
     )
     centers = {int(i): c for i, c in zip(sub_index.field_ids, sub_index.centers_W, strict=True)}
-    blocks = mb.candidate_blocks(grid, sub_index.centers_W, bank.radius_m, box)
+    if prior_first:
+        blocks = prior_surface_blocks(bank, grid, torch.from_numpy(sub_index.field_ids), box)
+    else:
+        blocks = mb.candidate_blocks(grid, sub_index.centers_W, bank.radius_m, box)
     dirty, cache.dirty = cache.dirty, set()
     todo = _blocks_to_compute(cache, dirty, grid, blocks, centers, bank, cfg, box, seen_fn)
     stats = MeshStats(candidate_blocks=len(blocks), computed_blocks=int(todo.sum()))
@@ -148,12 +154,12 @@ def extract_mesh_steps(
     compute = blocks[todo]
     for start in range(0, len(compute), cfg.mesh_blocks_per_step):
         batch = compute[start : start + cfg.mesh_blocks_per_step]
-        kept.update(_compute_blocks(bank, sub_index, cfg, grid, batch, stats, seen_fn))
+        kept.update(_compute_blocks(bank, sub_index, cfg, grid, batch, stats, seen_fn, prior_first))
         if start + cfg.mesh_blocks_per_step < len(compute):
             yield
     cache.blocks, cache.centers_W, cache.last_stats = kept, centers, stats
-    verts_idx, faces, colors = weld([kept[k] for k in keys])
-    vertices_W = verts_idx * voxel
+    verts_idx, faces, colors, offsets_m = weld([kept[k] for k in keys])
+    vertices_W = verts_idx * voxel + offsets_m
     if box is not None:
         vertices_W, faces, colors = crop(vertices_W, faces, colors, box)
     stats.surface_blocks = sum(1 for k in keys if len(kept[k].faces))
@@ -186,6 +192,7 @@ def _blocks_to_compute(
         float(bank.radius_m),
         float(bank.truncation_m),
         seen_fn is not None,
+        cfg.mesh_prior_first,
     )
     if cache.key != key:
         cache.clear()
@@ -212,6 +219,7 @@ def _query_unique(
     idx: np.ndarray,
     spacing_m: float,
     seen: Callable[[torch.Tensor], torch.Tensor] | None = None,
+    prior_only: bool = False,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """SDF (metres, NaN = unobserved) at unique lattice indices: (unique idx, sdf, inverse)."""
     lo = idx.min(0)
@@ -221,7 +229,7 @@ def _query_unique(
     p_W = torch.from_numpy((uniq * spacing_m).astype(np.float32))
     s = np.full(len(uniq), np.nan, np.float32)  # NaN = unobserved: no surface there
     keep = np.ones(len(uniq), bool) if seen is None else seen(p_W).cpu().numpy()
-    out = blend(bank, index, p_W[torch.from_numpy(keep)], cfg)
+    out = blend(bank, index, p_W[torch.from_numpy(keep)], cfg, prior_only=prior_only)
     vals = out.s.cpu().numpy() * float(bank.truncation_m)
     vals[~out.observed.cpu().numpy()] = np.nan  # outside every field
     s[keep] = vals
@@ -236,8 +244,10 @@ def _compute_blocks(
     blocks: np.ndarray,
     stats: MeshStats,
     seen_fn: SeenFn | None = None,
+    prior_first: bool = False,
 ) -> dict[tuple[int, int, int], Block]:
-    """Coarse pass, fine evaluation and marching cubes of the given blocks."""
+    """Coarse pass, fine evaluation and marching cubes of the given blocks (on the prior alone
+    with ``prior_first``, then refined onto prior + network in ``finish_blocks``)."""
     n = grid.cells + 1
     out: dict[tuple[int, int, int], Block] = {}
     if len(blocks) == 0:
@@ -247,7 +257,8 @@ def _compute_blocks(
         cidx = np.concatenate([mb.coarse_indices(grid, b) for b in blocks])
         margin = float(bank.truncation_m) + grid.factor * grid.voxel_m * 0.87
         seen = None if seen_fn is None else (lambda p: seen_fn(p, margin))
-        _, csdf, cinv = _query_unique(bank, index, cfg, cidx, grid.factor * grid.voxel_m, seen)
+        spacing = grid.factor * grid.voxel_m
+        _, csdf, cinv = _query_unique(bank, index, cfg, cidx, spacing, seen, prior_first)
         stats.coarse_points += len(csdf)
         coarse = csdf[cinv].reshape(len(blocks), nc3, nc3, nc3)
     plans, fidx = [], []
@@ -262,7 +273,7 @@ def _compute_blocks(
     allf = np.concatenate(fidx) if fidx else np.empty((0, 3), np.int64)
     fvals = np.empty(0, np.float32)
     if len(allf):
-        _, fsdf, finv = _query_unique(bank, index, cfg, allf, grid.voxel_m)
+        _, fsdf, finv = _query_unique(bank, index, cfg, allf, grid.voxel_m, None, prior_first)
         stats.fine_points += len(fsdf)
         fvals = fsdf[finv]
     start = 0
@@ -271,7 +282,7 @@ def _compute_blocks(
         start += len(local)
         volume[local[:, 0], local[:, 1], local[:, 2]] = vals
         out[tuple(int(v) for v in b)] = march(volume, b, grid)
-    finish_blocks(bank, index, cfg, grid, out, seen_fn)
+    finish_blocks(bank, index, cfg, grid, out, seen_fn, prior_first)
     return out
 
 

@@ -24,6 +24,7 @@ class Block:
     verts_idx: np.ndarray  # float64 [V, 3] global fine-lattice coordinates
     faces: np.ndarray  # int64 [F, 3]
     colors: np.ndarray  # uint8 [V, 3]
+    offsets_m: np.ndarray | None = None  # float32 [V, 3] refinement off the lattice edge
 
 
 def march(volume: np.ndarray, block: np.ndarray, grid: mb.Grid) -> Block:
@@ -57,21 +58,56 @@ def finish_blocks(
     grid: mb.Grid,
     out: dict,
     seen_fn: Callable[[torch.Tensor, float], torch.Tensor] | None,
+    prior_first: bool = False,
 ) -> None:
-    """Blended colour of every new vertex (one query); faces with an unseen vertex dropped."""
+    """Blended colour of every new vertex (one query); faces with an unseen vertex dropped.
+
+    ``prior_first``: the blocks were marched on the prior alone; each vertex is then moved onto
+    the zero set of prior + network (``newton_offsets``)."""
     parts = [b for b in out.values() if len(b.verts_idx)]
     if not parts:
         return
     p_W = torch.from_numpy(np.concatenate([b.verts_idx for b in parts]) * grid.voxel_m).float()
-    rgb = to_uint8(blend(bank, index, p_W, cfg, with_color=True).rgb)
+    full = blend(bank, index, p_W, cfg, with_color=True)
+    rgb = to_uint8(full.rgb)
+    offsets = None
+    if prior_first:
+        offsets = newton_offsets(bank, index, cfg, p_W, full, grid.voxel_m)
     seen = None if seen_fn is None else seen_fn(p_W, float(bank.truncation_m)).cpu().numpy()
     start = 0
     for b in parts:
         n = len(b.verts_idx)
         b.colors = rgb[start : start + n]
+        if offsets is not None:
+            b.offsets_m = offsets[start : start + n]
         if seen is not None:
             drop_unseen(b, seen[start : start + n])
         start += n
+
+
+def newton_offsets(
+    bank: Any,
+    index: FieldIndex,
+    cfg: QueryConfig,
+    p_W: torch.Tensor,
+    full: Any,
+    voxel_m: float,
+) -> np.ndarray:
+    """float32 ``[V, 3]``: one Newton step from vertices on the prior's zero set onto the zero
+    set of prior + network, along the prior's gradient (central differences of the prior
+    alone, a tenth of a voxel apart); at most one voxel, zero where unobserved."""
+    eps = 0.1 * voxel_m
+    probes = torch.cat(
+        [p_W + d for d in torch.eye(3) * eps] + [p_W - d for d in torch.eye(3) * eps]
+    )
+    s = blend(bank, index, probes, cfg, prior_only=True).s.cpu().numpy().reshape(6, -1)
+    grad = ((s[:3] - s[3:]) / (2 * eps)).T  # [V, 3] ds/dp, per metre
+    g2 = np.maximum((grad * grad).sum(1, keepdims=True), 1e-12)
+    step = -full.s.cpu().numpy()[:, None] * grad / g2
+    norm = np.linalg.norm(step, axis=1, keepdims=True)
+    step *= np.minimum(1.0, voxel_m / np.maximum(norm, 1e-12))
+    step[~full.observed.cpu().numpy() | ~np.isfinite(step).all(1)] = 0.0
+    return step.astype(np.float32)
 
 
 def drop_unseen(block: Block, seen: np.ndarray) -> None:
@@ -81,6 +117,8 @@ def drop_unseen(block: Block, seen: np.ndarray) -> None:
     used[faces.reshape(-1)] = True
     remap = np.cumsum(used) - 1
     block.verts_idx, block.colors = block.verts_idx[used], block.colors[used]
+    if block.offsets_m is not None:
+        block.offsets_m = block.offsets_m[used]
     block.faces = remap[faces]
 
 
@@ -93,15 +131,27 @@ def _edge_keys(verts_idx: np.ndarray) -> np.ndarray:
     return np.concatenate([base, code[:, None]], 1)
 
 
-def weld(blocks: list[Block]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Concatenate block meshes and merge vertices that lie on the same lattice edge."""
+def weld(blocks: list[Block]) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Concatenate block meshes and merge vertices that lie on the same lattice edge.
+
+    Returns:
+        Lattice coordinates ``[V, 3]``, faces, colours and refinement offsets (metres) of the
+        welded vertices.
+    """
     blocks = [b for b in blocks if len(b.faces)]
     if not blocks:
-        return np.empty((0, 3)), np.empty((0, 3), np.int64), np.empty((0, 3), np.uint8)
+        e = np.empty((0, 3))
+        return e, np.empty((0, 3), np.int64), np.empty((0, 3), np.uint8), e.astype(np.float32)
     offsets = np.cumsum([0] + [len(b.verts_idx) for b in blocks])
     verts = np.concatenate([b.verts_idx for b in blocks])
     faces = np.concatenate([b.faces + o for b, o in zip(blocks, offsets[:-1], strict=True)])
     colors = np.concatenate([b.colors for b in blocks])
+    offsets = np.concatenate(
+        [
+            b.offsets_m if b.offsets_m is not None else np.zeros((len(b.verts_idx), 3), np.float32)
+            for b in blocks
+        ]
+    )
     keys = _edge_keys(verts)
     lo = keys[:, :3].min(0)
     extent = keys[:, :3].max(0) - lo + 1
@@ -111,7 +161,7 @@ def weld(blocks: list[Block]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     good = (
         (faces[:, 0] != faces[:, 1]) & (faces[:, 1] != faces[:, 2]) & (faces[:, 0] != faces[:, 2])
     )
-    return verts[first], faces[good], colors[first]
+    return verts[first], faces[good], colors[first], offsets[first]
 
 
 def crop(

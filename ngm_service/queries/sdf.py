@@ -131,7 +131,13 @@ def _gradient_autograd(
             logit = -cfg.distance_factor * dist
             logit = logit - logit.detach().max() if logit.numel() else logit
             e = torch.exp(logit)
-            vals = evaluate_pairs(bank.forward, pairs.field, pp, cfg.infer_batch_points)
+            if getattr(bank, "prior", None) is None:
+                vals = evaluate_pairs(bank.forward, pairs.field, pp, cfg.infer_batch_points)
+            else:  # weights times the prior's coverage, as in queries.blend
+                vals = evaluate_pairs(
+                    _with_coverage(bank), pairs.field, pp, cfg.infer_batch_points, 5
+                )
+                e = e * vals[:, 4]
             num = p.new_zeros(chunk.shape[0]).index_add(0, pairs.point, e * vals[:, 3])
             den = p.new_zeros(chunk.shape[0]).index_add(0, pairs.point, e)
             s = num / den.clamp_min(1e-30)
@@ -142,3 +148,13 @@ def _gradient_autograd(
             return None
         grads.append(torch.where(pairs.observed[:, None], g, torch.zeros_like(g)))
     return torch.cat(grads) if grads else p_W.new_zeros((0, 3))
+
+
+def _with_coverage(bank: Any):
+    """``bank.forward`` with the prior's coverage as a fifth output channel."""
+
+    def forward(field_ids: torch.Tensor, p_W: torch.Tensor) -> torch.Tensor:
+        out, cov = bank.forward(field_ids, p_W, with_coverage=True)
+        return torch.cat([out, cov[..., None]], dim=-1)
+
+    return forward

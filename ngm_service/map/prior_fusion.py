@@ -1,0 +1,247 @@
+"""Projective TSDF fusion of a depth image into the prior grids of the fields it sees.
+
+For every grid point of a field in view: project it into the keyframe (nearest pixel), take
+``sdf = depth - z`` (z-depth difference, as Open3D's TSDF), skip it when ``sdf < -tau``
+(occluded), and average ``min(1, sdf / tau)`` into the point with weight 1 (capped count, so
+old observations fade slowly); colour is averaged where ``|sdf| < tau``. The grid is in the
+field's frame: the field's current pose places it, and a graph update later moves it with the
+field. On CPU the loop runs in numba (``map.numba_prior``), elsewhere as torch ops (the
+reference; tests compare both).
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from ngm_service.core.geometry import invert_se3_np
+from ngm_service.core.types import Intrinsics
+from ngm_service.map.prior import TSDF_SCALE, FieldPrior
+
+logger = logging.getLogger(__name__)
+
+
+def fields_in_view(
+    centers_W: np.ndarray,
+    T_W_C: np.ndarray,
+    intrinsics: Intrinsics,
+    radius_m: float,
+    far_m: float,
+) -> np.ndarray:
+    """bool ``[F]``: the field's cube (bounding sphere r sqrt 3) meets the camera frustum
+    within ``far_m``."""
+    if len(centers_W) == 0:
+        return np.zeros(0, bool)
+    T_C_W = invert_se3_np(np.asarray(T_W_C, np.float64))
+    c = np.asarray(centers_W, np.float64) @ T_C_W[:3, :3].T + T_C_W[:3, 3]
+    rad = radius_m * math.sqrt(3.0)
+    ok = (c[:, 2] > -rad) & (c[:, 2] < far_m + rad)
+    sides = (
+        (0, intrinsics.fx, intrinsics.cx, intrinsics.width),
+        (1, intrinsics.fy, intrinsics.cy, intrinsics.height),
+    )
+    # the four side planes through the camera centre (image edges), normals pointing inwards
+    for axis, focal, centre, size in sides:
+        for edge, sign in ((-0.5, 1.0), (size - 0.5, -1.0)):
+            normal = np.zeros(3)
+            normal[axis] = sign * focal
+            normal[2] = -sign * (edge - centre)
+            ok &= c @ (normal / np.linalg.norm(normal)) > -rad
+    return ok
+
+
+def fuse_keyframe(
+    prior: FieldPrior,
+    slots: Tensor,
+    T_W_F: Tensor,
+    T_W_C: np.ndarray,
+    intrinsics: Intrinsics,
+    depth_m: np.ndarray,
+    rgb: np.ndarray,
+    truncation_m: float,
+    depth_range_m: tuple[float, float],
+    keyframe_id: int | None = None,
+) -> int:
+    """Fuse one keyframe into the grids of ``slots``.
+
+    Args:
+        prior: The bank's prior grids.
+        slots: int64 ``[m]`` distinct field slots to update.
+        T_W_F: ``[m, 4, 4]`` their current world poses.
+        T_W_C: ``[4, 4]`` keyframe pose; intrinsics, depth_m ``[H, W]`` (0 = missing) and
+            rgb ``[H, W, 3]`` uint8: the keyframe.
+        truncation_m: tau.
+        depth_range_m: Valid depth (min, max).
+        keyframe_id: Recorded as a contributor of every slot it reached.
+
+    Returns:
+        Grid points updated.
+    """
+    slots = torch.as_tensor(slots, dtype=torch.long).reshape(-1)
+    if slots.numel() == 0:
+        return 0
+    T_C_W = invert_se3_np(np.asarray(T_W_C, np.float64))
+    T_C_F = T_C_W[None] @ torch.as_tensor(T_W_F).detach().cpu().double().numpy()
+    depth = np.ascontiguousarray(depth_m, np.float32)
+    image = np.ascontiguousarray(rgb, np.uint8)
+    if prior.device.type == "cpu":
+        hits = _fuse_numba(
+            prior, slots, T_C_F, intrinsics, depth, image, truncation_m, depth_range_m
+        )
+    else:
+        hits = None
+    if hits is None:
+        hits = fuse_torch(
+            prior, slots, T_C_F, intrinsics, depth, image, truncation_m, depth_range_m
+        )
+    if keyframe_id is not None:
+        for j, (s, h) in enumerate(zip(slots.tolist(), hits.tolist(), strict=True)):
+            if h > 0:
+                prior.note_contributor(s, keyframe_id, invert_se3_np(T_C_F[j]))
+    return int(hits.sum())
+
+
+def _fuse_numba(
+    prior: FieldPrior,
+    slots: Tensor,
+    T_C_F: np.ndarray,
+    intr: Intrinsics,
+    depth: np.ndarray,
+    image: np.ndarray,
+    tau: float,
+    depth_range_m: tuple[float, float],
+) -> np.ndarray | None:
+    """Per-slot hits of the numba kernel, or None without numba."""
+    try:
+        from ngm_service.map import numba_prior
+    except ImportError:
+        return None
+    m, n = slots.numel(), prior.n
+    counts = np.zeros(m * n, np.int64)
+    one = np.zeros(1, np.uint8)
+    f32 = np.float32
+    numba_prior.fuse(
+        prior.tsdf.numpy().reshape(-1),
+        prior.weight.numpy().reshape(-1),
+        prior.rgb.numpy().reshape(-1) if prior.color else one,
+        prior.color_weight.numpy().reshape(-1) if prior.color else one,
+        slots.numpy().astype(np.int64),
+        np.ascontiguousarray(T_C_F[:, :3, :4], f32),
+        np.array([intr.fx, intr.fy, intr.cx, intr.cy], f32),
+        depth,
+        image,
+        n,
+        f32(prior.spacing_m),
+        f32(prior.radius_m),
+        f32(tau),
+        f32(depth_range_m[0]),
+        f32(depth_range_m[1]),
+        int(prior.cfg.max_weight),
+        prior.color,
+        counts,
+    )
+    return counts.reshape(m, n).sum(axis=1)
+
+
+def grid_points_F(prior: FieldPrior) -> Tensor:
+    """float32 ``[n^3, 3]`` grid points in the field frame (x-major, as the flat grids)."""
+    axis = -prior.radius_m + torch.arange(prior.n, dtype=torch.float32) * np.float32(
+        prior.spacing_m
+    )
+    gx, gy, gz = torch.meshgrid(axis, axis, axis, indexing="ij")
+    return torch.stack([gx, gy, gz], dim=-1).reshape(-1, 3)
+
+
+def fuse_torch(
+    prior: FieldPrior,
+    slots: Tensor,
+    T_C_F: np.ndarray,
+    intr: Intrinsics,
+    depth: np.ndarray,
+    image: np.ndarray,
+    tau: float,
+    depth_range_m: tuple[float, float],
+) -> np.ndarray:
+    """The fusion as torch ops on the prior's device (reference and GPU path); per-slot hits."""
+    dev = prior.device
+    p_F = grid_points_F(prior).to(dev)
+    depth_t = torch.from_numpy(depth).to(dev)
+    image_t = torch.from_numpy(image).to(dev)
+    H, W = depth.shape
+    lo, hi = (torch.tensor(v, dtype=torch.float32) for v in depth_range_m)
+    tau32 = torch.tensor(tau, dtype=torch.float32)
+    wmax = int(prior.cfg.max_weight)
+    hits = np.zeros(slots.numel(), np.int64)
+    for j, f in enumerate(slots.tolist()):
+        R = torch.from_numpy(T_C_F[j, :3, :3].astype(np.float32)).to(dev)
+        t = torch.from_numpy(T_C_F[j, :3, 3].astype(np.float32)).to(dev)
+        p_C = p_F @ R.T + t
+        xc, yc, zc = p_C[:, 0], p_C[:, 1], p_C[:, 2]
+        ok = zc > lo
+        zs = torch.where(ok, zc, torch.ones_like(zc))
+        uf = torch.floor(intr.fx * xc / zs + intr.cx + 0.5)
+        vf = torch.floor(intr.fy * yc / zs + intr.cy + 0.5)
+        ok &= (uf >= 0) & (uf < W) & (vf >= 0) & (vf < H)
+        ui = uf.clamp(0, W - 1).long()
+        vi = vf.clamp(0, H - 1).long()
+        d = depth_t[vi, ui]
+        ok &= (d > lo) & (d <= hi)
+        sdf = d - zc
+        ok &= sdf >= -tau32
+        idx = torch.nonzero(ok, as_tuple=True)[0]
+        hits[j] = idx.numel()
+        if not hits[j]:
+            continue
+        s = torch.clamp(sdf[idx] / tau32, max=1.0)
+        w = prior.weight[f, idx].to(torch.int64)
+        wf = w.to(torch.float32)
+        old = prior.tsdf[f, idx].to(torch.float32) * np.float32(1.0 / TSDF_SCALE)
+        new = (old * wf + s) / (wf + 1.0)
+        prior.tsdf[f, idx] = torch.floor(new * np.float32(TSDF_SCALE) + 0.5).to(torch.int16)
+        prior.weight[f, idx] = torch.clamp(w + 1, max=wmax).to(torch.uint8)
+        if prior.color:
+            near = idx[sdf[idx].abs() < tau32]
+            cw = prior.color_weight[f, near].to(torch.int64)
+            cwf = cw.to(torch.float32)[:, None]
+            x = image_t[vi[near], ui[near]].to(torch.float32)
+            o = prior.rgb[f, near].to(torch.float32)
+            prior.rgb[f, near] = torch.floor((o * cwf + x) / (cwf + 1.0) + 0.5).to(torch.uint8)
+            prior.color_weight[f, near] = torch.clamp(cw + 1, max=wmax).to(torch.uint8)
+    return hits
+
+
+def fuse_into_bank(
+    bank: object,
+    keyframe_id: int,
+    T_W_C: np.ndarray,
+    intrinsics: Intrinsics,
+    depth_m: np.ndarray,
+    rgb: np.ndarray,
+) -> np.ndarray:
+    """Fuse a keyframe into the prior of every live field of ``bank`` whose cube it sees.
+
+    Returns:
+        int64 slots that were considered (empty without prior or valid depth).
+    """
+    prior: FieldPrior | None = getattr(bank, "prior", None)
+    cfg = bank.cfg  # type: ignore[attr-defined]
+    depth = np.asarray(depth_m, np.float32)
+    valid = (depth > cfg.min_depth_m) & (depth <= cfg.max_depth_m)
+    if prior is None or not valid.any():
+        return np.empty(0, np.int64)
+    ids = bank.alive_ids().cpu()  # type: ignore[attr-defined]
+    centers = bank.centers_W()[ids.to(bank.device)].cpu().double().numpy()  # type: ignore[attr-defined]
+    tau = float(bank.truncation_m)  # type: ignore[attr-defined]
+    far = float(depth[valid].max()) + tau
+    seen = fields_in_view(centers, T_W_C, intrinsics, float(bank.radius_m), far)  # type: ignore[attr-defined]
+    slots = ids[torch.from_numpy(seen)]
+    T_W_F = bank.T_W_F[slots.to(bank.device)]  # type: ignore[attr-defined]
+    fuse_keyframe(
+        prior, slots, T_W_F, T_W_C, intrinsics, depth, rgb, tau,
+        (cfg.min_depth_m, cfg.max_depth_m), keyframe_id,
+    )  # fmt: skip
+    return slots.numpy()
