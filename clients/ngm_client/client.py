@@ -65,7 +65,10 @@ class NgmClient:
     Args:
         session: An open Zenoh session (see ``connect`` to open one).
         map_id: Map to talk to (keys ``ngm/<map_id>/...``).
-        timeout_s: Default timeout of every request.
+        timeout_s: Default timeout of every request but mesh and render.
+        slow_timeout_s: Default timeout of mesh and render requests: the service's own
+            deadline for them (``engine.slow_query_timeout_s``, 300 s), so that a big map's
+            mesh is not given up by the client while the service still works on it.
         ingest_retries: Attempts of an ingest call on BUSY / unavailable / timeout / not ready.
         backoff_s: First retry delay; doubles per attempt, at most 2 s.
         owns_session: Close the session in ``close``.
@@ -77,6 +80,7 @@ class NgmClient:
         map_id: str = "default",
         *,
         timeout_s: float = 10.0,
+        slow_timeout_s: float = 300.0,
         ingest_retries: int = 8,
         backoff_s: float = 0.05,
         owns_session: bool = False,
@@ -84,6 +88,7 @@ class NgmClient:
         self.session = session
         self.keys = MapKeys(map_id)
         self.timeout_s = timeout_s
+        self.slow_timeout_s = slow_timeout_s
         self.ingest_retries = max(1, ingest_retries)
         self.backoff_s = backoff_s
         self._owns_session = owns_session
@@ -114,7 +119,8 @@ class NgmClient:
             root_ca_certificate: PEM file of the CA of the router's TLS certificate.
             connect_certificate: PEM client certificate for mutual TLS.
             connect_private_key: Its PEM private key.
-            **kwargs: ``timeout_s``, ``ingest_retries``, ``backoff_s`` (see the class).
+            **kwargs: ``timeout_s``, ``slow_timeout_s``, ``ingest_retries``, ``backoff_s`` (see
+                the class).
 
         Returns:
             The client; close it (or use it as a context manager) when done.
@@ -353,7 +359,7 @@ class NgmClient:
             voxel_size_m: Marching-cubes voxel size, metres.
             bounds: None (the whole map) or ``(min_xyz, max_xyz)`` in world metres.
             format: ``ply`` or ``glb`` (file bytes in ``Mesh.data``) or ``arrays``.
-            timeout_s: Request timeout (meshing a big map can take a while).
+            timeout_s: Request timeout (default ``slow_timeout_s``).
 
         Returns:
             ``Mesh``; ``Mesh.save(path)`` writes the PLY/GLB file.
@@ -365,6 +371,7 @@ class NgmClient:
         req = _build(
             MeshRequest, voxel_size_m=voxel_size_m, bounds_min=lo, bounds_max=hi, format=format
         )  # type: ignore[arg-type]
+        timeout_s = self.slow_timeout_s if timeout_s is None else timeout_s
         data = self._request(self.keys.mesh, req, timeout_s, zt.PRIORITY_BULK)
         return Mesh.from_reply(zt.decode_reply(data, MeshReply, self.keys.mesh))
 
@@ -386,7 +393,7 @@ class NgmClient:
             width: Image width; the intrinsics are rescaled when it differs from theirs.
             height: Image height (same rule).
             outputs: Any of ``rgb``, ``depth``, ``normals``.
-            timeout_s: Request timeout.
+            timeout_s: Request timeout (default ``slow_timeout_s``).
 
         Returns:
             ``RenderedView`` with ``rgb`` uint8 ``[H, W, 3]`` and ``depth_m`` float32 ``[H, W]``.
@@ -400,6 +407,7 @@ class NgmClient:
             intrinsics=as_intrinsics(intrinsics, width, height),
             outputs=list(outputs),
         )  # type: ignore[arg-type]
+        timeout_s = self.slow_timeout_s if timeout_s is None else timeout_s
         data = self._request(self.keys.render, req, timeout_s, zt.PRIORITY_BULK)
         return RenderedView.from_reply(zt.decode_reply(data, RenderReply, self.keys.render))
 

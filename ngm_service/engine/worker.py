@@ -1,16 +1,20 @@
 """The worker loop: the one thread that owns the device and the map.
 
-Each turn of the loop does one unit of work, always in this order:
+Each turn of the loop does, in this order:
 
 1. every waiting fast query (SDF, status), each checked against its deadline;
-2. one unit of the current slow query (a band of a rendered view, a mesh extraction);
-3. one ingest command (keyframe, graph update, frame pose, save, reset);
-4. one training step, except within ``query_grace_s`` of the last query (so that a client's
+2. the re-fusion of one field whose prior a graph update left stale (``map.prior_upkeep``);
+3. one unit of the current slow query (a band of a rendered view, a mesh extraction);
+4. then one ingest command (keyframe, graph update, frame pose, save, reset), or else
+5. one training step, except within ``query_grace_s`` of the last query (so that a client's
    back-to-back queries do not each wait for a step; training still runs at least every
    ``max_train_gap_s``). Continuous mode trains whenever there is data; lockstep mode runs
    the ``iterations_per_frame`` steps owed to the last keyframe, whose ack waits for them.
 
-So a fast query waits for at most one unit of other work: one training step, one render band
+So a mesh or render advances by one unit per turn while ingest and training go on between its
+units (they used to wait for the whole extraction).
+
+So a fast query waits for at most the units of one turn: a training step, a render band
 (``render_chunk_pixels``) or one mesh unit. With ``concurrent_queries`` the fast lane is served
 by the engine's query thread instead (``engine.query_thread``) and a query waits at most for a
 unit that holds the map lock: an ingest command, a render band or mesh unit, or the write-back
@@ -167,8 +171,8 @@ class Worker:
         busy = False if self.concurrent_queries else self._serve_fast()
         if busy:
             self.note_query()
-        if self._slow_unit():
-            return True
+        busy |= self._upkeep_one()
+        busy |= self._slow_unit()
         if self._lockstep is None and not self._training_overdue(train) and self._ingest_one():
             return True
         if self._lockstep is not None and not train:
@@ -176,7 +180,21 @@ class Worker:
             return True
         if not train or self._holding_for_queries():
             return busy
-        return self._train_one()
+        return self._train_one() or busy
+
+    def _upkeep_one(self) -> bool:
+        """Fuse one field's prior again when a graph update left it stale (the map then
+        matches the graph within a few turns; see ``map.prior_upkeep``)."""
+        maintain = getattr(self.mapper, "maintain_prior", None)
+        if maintain is None or not getattr(self.mapper, "prior_stale", 0):
+            return False
+        own_guard = getattr(self.mapper, "write_guard", None) is not None
+        try:
+            with nullcontext() if own_guard else self.map_lock.write():
+                maintain(1)
+        except Exception:  # the stale field stays as it is; the map keeps serving
+            logger.exception("prior re-fusion failed")
+        return True
 
     def _training_overdue(self, train: bool) -> bool:
         """Continuous mode: training has waited ``max_train_gap_s`` behind a busy ingest lane
@@ -258,6 +276,10 @@ class Worker:
 
     def _slow_unit(self) -> bool:
         if self._slow is None:
+            if self._lanes.ingest.qsize():
+                # read your writes: a mesh or render starts once the keyframes and graph
+                # updates acknowledged before it are in the map (ingest drains in ~0.1 s each)
+                return False
             try:
                 cmd = self._lanes.slow.get_nowait()
             except queue.Empty:

@@ -89,8 +89,12 @@ def _compile() -> None:
 
         t0 = time.perf_counter()
         logger.info("loading or compiling the numba query kernels (~15 s the first time)")
+        from ngm_service.map import numba_prior as npk
+
         _run_tiny(nk)
-        for kernel in (nk.permuto_blend, nk.knn_brute):
+        _run_tiny_prior(npk)
+        kernels = (nk.permuto_blend, nk.knn_brute, npk.fuse, npk.prior_volumes, npk.prior_gradient)
+        for kernel in kernels:
             kernel.disable_compile()  # other signatures raise instead of compiling
         _STATE.module = nk
         logger.info(
@@ -117,6 +121,29 @@ def _run_tiny(nk: ModuleType) -> None:
         np.zeros((cap, 4, H), f32), np.zeros((cap, 4), f32), f32(1.0), f32(0.5), f32(10.0),
         f32(1e-3), T, np.array([1, 2, 3], np.int64), *_no_prior(), np.zeros((1, 4), f32),
         np.zeros(1, np.bool_),
+    )  # fmt: skip
+
+
+def _run_tiny_prior(npk: ModuleType) -> None:
+    """Compile the prior's kernels (``map.numba_prior``) for the types their callers pass."""
+    f32, u8, n = np.float32, np.uint8, 2
+    tsdf, w = np.zeros(n**3, np.int16), np.zeros(n**3, u8)
+    rgb, cw = np.zeros(3 * n**3, u8), np.zeros(n**3, u8)
+    T_C_F = np.zeros((1, 3, 4), f32)
+    npk.fuse(
+        tsdf, w, rgb, cw, np.zeros(1, np.int64), T_C_F, np.ones(4, f32), np.zeros((1, 1), f32),
+        np.zeros((1, 1, 3), u8), n, f32(1.0), f32(0.5), f32(0.1), f32(0.1), f32(1.0), 8, True,
+        np.zeros(n, np.int64),
+    )  # fmt: skip
+    T_W_F = np.eye(4, dtype=f32)[None]
+    npk.prior_volumes(
+        np.zeros((1, 3), np.int64), 1, 0.5, np.zeros((1, 2), np.int64), np.zeros((1, 3)), T_W_F,
+        f32(1.0), 1.5, f32(0.5), f32(10.0), f32(1e-3), f32(0.1), tsdf, w, n,
+        np.zeros((1, 2, 2, 2), f32),
+    )  # fmt: skip
+    npk.prior_gradient(
+        np.zeros((1, 3), f32), np.zeros((1, 2), np.int64), np.zeros((1, 2), f32), T_W_F,
+        f32(0.5), f32(10.0), f32(1e-3), f32(1e-3), tsdf, w, n, np.zeros((1, 3), f32),
     )  # fmt: skip
 
 
@@ -165,13 +192,13 @@ def knn(
     return rows, dist
 
 
-def applies(bank: Any, n_points: int, with_net: bool = True) -> bool:
+def applies(bank: Any, n_points: int, with_net: bool = True, coherent: bool = False) -> bool:
     """Whether :func:`blend_points` evaluates ``n_points`` points of this bank: compiled, at
-    most ``MAX_POINTS`` points (any number for the prior alone, which has no faster path), a
-    CPU bank with the permutohedral encoding."""
+    most ``MAX_POINTS`` points (any number for the prior alone, which has no faster path, or for
+    spatially coherent points), a CPU bank with the permutohedral encoding."""
     from ngm_service.map.encoding_permuto import PermutohedralEncoding
 
-    if (with_net and n_points > MAX_POINTS) or ready() is None:
+    if (with_net and not coherent and n_points > MAX_POINTS) or ready() is None:
         return False
     if not with_net and getattr(bank, "prior", None) is None:
         return False
@@ -181,7 +208,13 @@ def applies(bank: Any, n_points: int, with_net: bool = True) -> bool:
 
 
 def blend_points(
-    bank: Any, p_W: np.ndarray, ids: np.ndarray, dist: np.ndarray, cfg: Any, with_net: bool = True
+    bank: Any,
+    p_W: np.ndarray,
+    ids: np.ndarray,
+    dist: np.ndarray,
+    cfg: Any,
+    with_net: bool = True,
+    coherent: bool = False,
 ) -> tuple[np.ndarray, np.ndarray] | None:
     """Blended raw ``(r, g, b, s)`` and the observed mask at points, or None where the torch
     path serves (not :func:`applies`, or inputs the kernel must not read).
@@ -192,9 +225,10 @@ def blend_points(
         ids, dist: ``[N, k]`` nearest fields of each point (``FieldIndex.knn``).
         cfg: ``QueryConfig`` (distance factor and skip weight).
         with_net: False blends the prior alone (``map.prior``).
+        coherent: Spatially coherent points (any number, see :func:`applies`).
     """
     n = p_W.shape[0]
-    if not applies(bank, n, with_net):
+    if not applies(bank, n, with_net, coherent):
         return None
     nk = ready()
     ids, dist = _arg(ids, np.int64), _arg(dist, np.float32)

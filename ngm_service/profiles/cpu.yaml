@@ -11,6 +11,10 @@ map:
     finest_scale: 0.0011659144011798323  # = the paper's level 12 of 16 (geomspace 1 .. 1e-4)
     features_per_level: 2
     log2_table_size: 12
+  # geometry and colour from the first keyframe that sees a field; the network learns the
+  # residual (docs/method.md "Explicit prior"): live maps complete at the end of the stream
+  prior:
+    enabled: true
 training:
   iterations_per_frame: 5
   fields_per_step: 8

@@ -221,15 +221,16 @@ def _blend_kernel(
     cfg: QueryConfig,
     with_color: bool,
     prior_only: bool = False,
+    coherent: bool = False,
 ) -> Blended | None:
     """:func:`blend` of one chunk by the numba kernel (``map.cpu_kernels``), None where it
     does not apply (GPU, other encodings, not compiled yet, ``cfg.cpu_kernels`` off)."""
     with_net = not prior_only
-    if not cfg.cpu_kernels or not cpu_kernels.applies(bank, p_W.shape[0], with_net):
+    if not cfg.cpu_kernels or not cpu_kernels.applies(bank, p_W.shape[0], with_net, coherent):
         return None  # (before the neighbour search, which the torch path would repeat)
     pts = p_W.numpy()
     ids, dist = index.knn(pts, cfg.knn, max_distance_m=search_radius_m(bank, cfg))
-    done = cpu_kernels.blend_points(bank, pts, ids.numpy(), dist.numpy(), cfg, with_net)
+    done = cpu_kernels.blend_points(bank, pts, ids.numpy(), dist.numpy(), cfg, with_net, coherent)
     if done is None:
         return None
     out = torch.from_numpy(done[0])
@@ -243,6 +244,7 @@ def blend(
     cfg: QueryConfig,
     with_color: bool = False,
     prior_only: bool = False,
+    coherent: bool = False,
 ) -> Blended:
     """Blended raw outputs at points, without autograd, chunked by ``cfg.chunk_points``.
 
@@ -254,6 +256,10 @@ def blend(
         with_color: Also blend the colour.
         prior_only: Blend the fields' priors alone, without their networks (a bank with
             ``prior``; the mesh's surface search).
+        coherent: The points are spatially coherent (e.g. mesh vertices, block by block): on
+            CPU the numba kernel then serves any number of points (its table reads stay in
+            cache: 309k mesh vertices 0.35 s, against 1.0 s on the torch path; for scattered
+            points the torch path wins beyond ``cpu_kernels.MAX_POINTS``).
 
     Returns:
         The blended outputs on the bank's device.
@@ -263,7 +269,7 @@ def blend(
     with torch.no_grad():
         for start in range(0, p_W.shape[0], cfg.chunk_points):
             chunk = p_W[start : start + cfg.chunk_points]
-            part = _blend_kernel(bank, index, chunk, cfg, with_color, prior_only)
+            part = _blend_kernel(bank, index, chunk, cfg, with_color, prior_only, coherent)
             if part is None:
                 pairs = find_pairs(bank, index, chunk, cfg)
                 if prior_only:

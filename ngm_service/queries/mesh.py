@@ -23,7 +23,7 @@ from ngm_service.map.neighbours import FieldIndex
 from ngm_service.queries import mesh_blocks as mb
 from ngm_service.queries.blend import blend, skip_distance_m
 from ngm_service.queries.config import QueryConfig
-from ngm_service.queries.mesh_prior import prior_surface_blocks
+from ngm_service.queries.mesh_prior import prior_block_volumes, prior_surface_blocks
 from ngm_service.queries.mesh_weld import Block, crop, finish_blocks, march, weld
 
 SeenFn = Callable[[torch.Tensor, float], torch.Tensor]
@@ -251,6 +251,13 @@ def _compute_blocks(
     n = grid.cells + 1
     out: dict[tuple[int, int, int], Block] = {}
     if len(blocks) == 0:
+        return out
+    volumes = prior_block_volumes(bank, index, cfg, grid, blocks) if prior_first else None
+    if volumes is not None:  # the prior on the whole lattice is cheaper than a coarse pass
+        stats.fine_points += volumes.size
+        for b, volume in zip(blocks, volumes, strict=True):
+            out[tuple(int(v) for v in b)] = march(volume, b, grid)
+        finish_blocks(bank, index, cfg, grid, out, seen_fn, prior_first)
         return out
     nc3 = grid.coarse_per_block + 3
     if grid.factor > 1:

@@ -59,3 +59,69 @@ def prior_surface_blocks(
         box_lo, box_hi = blocks * grid.block_m, (blocks + 1) * grid.block_m
         blocks = blocks[np.all(box_hi >= bounds[0], 1) & np.all(box_lo <= bounds[1], 1)]
     return blocks.astype(np.int64)
+
+
+def prior_block_volumes(bank: Any, index: Any, cfg: Any, grid: mb.Grid, blocks: np.ndarray):
+    """float32 ``[B, cells + 1, cells + 1, cells + 1]`` blended prior SDF (metres, NaN where
+    unobserved) on the fine lattice of ``blocks``, by the numba kernel; None where it does not
+    apply (not on CPU, numba missing or ``cfg.cpu_kernels`` off: the caller evaluates points).
+
+    Equals ``blend(prior_only=True)`` at the lattice points up to float rounding.
+    """
+    from ngm_service.map import cpu_kernels
+    from ngm_service.queries.blend import search_radius_m
+
+    if not cfg.cpu_kernels or bank.device.type != "cpu" or cpu_kernels.ready() is None:
+        return None
+    from ngm_service.map import numba_prior
+
+    ids, centers = index.field_ids, index.centers_W
+    search = search_radius_m(bank, cfg)
+    mid = (blocks + 0.5) * grid.block_m
+    reach = search + grid.block_m * np.sqrt(3) / 2
+    near = np.linalg.norm(mid[:, None, :] - centers[None], axis=2) < reach  # [B, F]
+    width = max(2, int(near.sum(1).max(initial=0)))
+    local = np.full((len(blocks), width), -1, np.int64)
+    for b in range(len(blocks)):
+        hit = ids[near[b]]
+        local[b, : len(hit)] = hit
+    prior = bank.prior
+    m = grid.cells + 1
+    out = np.empty((len(blocks), m, m, m), np.float32)
+    f32 = np.float32
+    numba_prior.prior_volumes(
+        np.ascontiguousarray(blocks, np.int64), int(grid.cells), float(grid.voxel_m), local,
+        np.ascontiguousarray(bank.centers_W().cpu().numpy(), np.float64),
+        np.ascontiguousarray(bank.T_W_F.cpu().numpy(), f32), f32(bank.radius_m), float(search),
+        f32(0.5 / bank.radius_m), f32(cfg.distance_factor), f32(cfg.skip_weight),
+        f32(bank.truncation_m), prior.tsdf.numpy().reshape(-1), prior.weight.numpy().reshape(-1),
+        int(prior.n), out,
+    )  # fmt: skip
+    return out
+
+
+def prior_gradient(bank: Any, index: Any, cfg: Any, p_W: torch.Tensor, eps_m: float) -> np.ndarray:
+    """float32 ``[N, 3]`` gradient (per metre) of the blended prior s at points: central
+    differences ``eps_m`` apart of each field's prior, with the point's own blending weights
+    (numba kernel on CPU, else differences of ``blend(prior_only=True)``)."""
+    from ngm_service.map import cpu_kernels
+    from ngm_service.queries.blend import blend, search_radius_m
+
+    pts = p_W.detach().cpu().float().contiguous()
+    if cfg.cpu_kernels and bank.device.type == "cpu" and cpu_kernels.ready() is not None:
+        from ngm_service.map import numba_prior
+
+        ids, dist = index.knn(pts.numpy(), cfg.knn, max_distance_m=search_radius_m(bank, cfg))
+        grad = np.zeros((pts.shape[0], 3), np.float32)
+        f32, prior = np.float32, bank.prior
+        numba_prior.prior_gradient(
+            pts.numpy(), ids.numpy().astype(np.int64), dist.numpy().astype(f32),
+            np.ascontiguousarray(bank.T_W_F.cpu().numpy(), f32), f32(0.5 / bank.radius_m),
+            f32(cfg.distance_factor), f32(cfg.skip_weight), f32(eps_m),
+            prior.tsdf.numpy().reshape(-1), prior.weight.numpy().reshape(-1), int(prior.n), grad,
+        )  # fmt: skip
+        return grad
+    steps = torch.eye(3) * eps_m
+    probes = torch.cat([pts + d for d in steps] + [pts - d for d in steps])
+    s = blend(bank, index, probes, cfg, prior_only=True).s.cpu().numpy().reshape(6, -1)
+    return ((s[:3] - s[3:]) / (2 * eps_m)).T.astype(np.float32)

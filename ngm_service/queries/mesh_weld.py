@@ -14,6 +14,7 @@ from ngm_service.map.neighbours import FieldIndex
 from ngm_service.queries import mesh_blocks as mb
 from ngm_service.queries.blend import blend
 from ngm_service.queries.config import QueryConfig
+from ngm_service.queries.mesh_prior import prior_gradient
 from ngm_service.queries.sdf import to_uint8
 
 
@@ -68,7 +69,7 @@ def finish_blocks(
     if not parts:
         return
     p_W = torch.from_numpy(np.concatenate([b.verts_idx for b in parts]) * grid.voxel_m).float()
-    full = blend(bank, index, p_W, cfg, with_color=True)
+    full = blend(bank, index, p_W, cfg, with_color=True, coherent=True)
     rgb = to_uint8(full.rgb)
     offsets = None
     if prior_first:
@@ -94,14 +95,9 @@ def newton_offsets(
     voxel_m: float,
 ) -> np.ndarray:
     """float32 ``[V, 3]``: one Newton step from vertices on the prior's zero set onto the zero
-    set of prior + network, along the prior's gradient (central differences of the prior
-    alone, a tenth of a voxel apart); at most one voxel, zero where unobserved."""
-    eps = 0.1 * voxel_m
-    probes = torch.cat(
-        [p_W + d for d in torch.eye(3) * eps] + [p_W - d for d in torch.eye(3) * eps]
-    )
-    s = blend(bank, index, probes, cfg, prior_only=True).s.cpu().numpy().reshape(6, -1)
-    grad = ((s[:3] - s[3:]) / (2 * eps)).T  # [V, 3] ds/dp, per metre
+    set of prior + network, along the prior's gradient (``mesh_prior.prior_gradient``); at
+    most one voxel, zero where unobserved."""
+    grad = prior_gradient(bank, index, cfg, p_W, 0.1 * voxel_m)  # [V, 3] ds/dp, per metre
     g2 = np.maximum((grad * grad).sum(1, keepdims=True), 1e-12)
     step = -full.s.cpu().numpy()[:, None] * grad / g2
     norm = np.linalg.norm(step, axis=1, keepdims=True)
