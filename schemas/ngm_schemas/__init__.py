@@ -31,7 +31,15 @@ from .ingest import (
 )
 from .keys import DEFAULT_MAP_ID, MAP_ID_PATTERN, MapId, MapKeys, validate_map_id
 from .messages import MESSAGES
-from .pose import LAST_ROW_TOL, ROTATION_TOL, Pose4x4, pose_from_numpy, pose_to_numpy
+from .pose import (
+    LAST_ROW_TOL,
+    ROTATION_TOL,
+    Pose4x4,
+    orthonormalize_pose,
+    pose_from_numpy,
+    pose_to_numpy,
+    rotation_error,
+)
 from .queries import (
     MAX_QUERY_POINTS,
     MAX_RENDER_SIDE,
@@ -98,8 +106,10 @@ __all__ = [
     "WireModel",
     "decode",
     "encode",
+    "orthonormalize_pose",
     "pose_from_numpy",
     "pose_to_numpy",
+    "rotation_error",
     "schema_error_from",
     "validate_map_id",
 ]

@@ -48,7 +48,10 @@ class KeyframeMsg(WireMessage):
     """Capture time, seconds (front-end clock)."""
 
     T_W_C: Pose4x4
-    """Camera-to-world pose of the keyframe."""
+    """Camera-to-world pose of the keyframe. Its rotation must be orthonormal within
+    ``ROTATION_TOL`` (1e-2, ``max|RᵀR − I|``); the service re-orthonormalises it (nearest
+    rotation, translation kept) and refuses a worse one with ``INVALID_REQUEST`` naming the
+    field, the error and the tolerance."""
 
     intrinsics: IntrinsicsMsg
     """Camera intrinsics; ``width``/``height`` must match the images."""
@@ -99,7 +102,10 @@ class KeyframePose(WireModel):
     """Keyframe id, as sent in ``KeyframeMsg``."""
 
     T_W_C: Pose4x4
-    """New camera-to-world pose."""
+    """New camera-to-world pose. Its rotation must be orthonormal within ``ROTATION_TOL``
+    (1e-2, ``max|RᵀR − I|``); the service re-orthonormalises it (nearest rotation, translation
+    kept) and refuses a worse one with ``INVALID_REQUEST`` naming the field, the keyframe id,
+    the error and the tolerance."""
 
 
 class GraphEdgeMsg(WireModel):
@@ -155,4 +161,5 @@ class FrameMsg(WireMessage):
     """Capture time, seconds (front-end clock)."""
 
     T_W_C: Pose4x4
-    """Camera-to-world pose of the frame."""
+    """Camera-to-world pose of the frame; rotation orthonormal within ``ROTATION_TOL`` (1e-2),
+    re-orthonormalised by the service; a worse pose is dropped (best effort, logged)."""

@@ -2,6 +2,11 @@
 
 Poses are camera-to-world (``T_W_C``) homogeneous matrices in the OpenCV camera convention
 (x right, y down, z forward), translation in metres.
+
+Real systems ship rotations that are orthonormal only to a few 1e-4 (poses printed with few
+digits, float32 pipelines, quaternions normalised loosely), so the contract accepts rotations
+within ``ROTATION_TOL`` of orthonormal and the receiver projects them onto the nearest rotation
+with :func:`orthonormalize_pose` before use. Worse ones are refused with the measured error.
 """
 
 from __future__ import annotations
@@ -9,40 +14,104 @@ from __future__ import annotations
 from typing import Annotated, Any
 
 import numpy as np
-from pydantic import AfterValidator, BeforeValidator, Field
+from pydantic import AfterValidator, BeforeValidator, Field, ValidationInfo
 
 from ._base import value_error
 
-__all__ = ["LAST_ROW_TOL", "ROTATION_TOL", "Pose4x4", "pose_from_numpy", "pose_to_numpy"]
+__all__ = [
+    "LAST_ROW_TOL",
+    "ROTATION_TOL",
+    "Pose4x4",
+    "orthonormalize_pose",
+    "pose_from_numpy",
+    "pose_to_numpy",
+    "rotation_error",
+]
 
 LAST_ROW_TOL = 1e-6
 """Largest deviation of the last row from ``[0, 0, 0, 1]``."""
 
-ROTATION_TOL = 1e-3
-"""Largest ``||RᵀR − I||∞`` accepted for the rotation block."""
+ROTATION_TOL = 1e-2
+"""Largest orthonormality error ``||RᵀR − I||∞`` (largest absolute entry, see
+:func:`rotation_error`) accepted for the rotation block of a pose.
+
+Within it a pose is accepted and re-orthonormalised by the receiver (:func:`orthonormalize_pose`:
+nearest rotation, translation kept); beyond it the pose is refused with ``INVALID_REQUEST``
+naming the field, the measured error and this tolerance. 1e-2 is some 25 times the error seen
+in real recordings (about 4e-4, e.g. a Kinect sequence as shipped, whose error the front-end's
+own pose composition may double); a matrix further off than that is a bug, not round-off.
+"""
 
 
 def _sci(x: float) -> str:
     return f"{x:.0e}".replace("e-0", "e-")
 
 
+def rotation_error(R: np.ndarray[Any, Any]) -> float:
+    """Orthonormality error of a rotation block: the largest absolute entry of ``RᵀR − I``.
+
+    Args:
+        R: A 3x3 matrix (or the 4x4 pose whose upper-left block it is).
+
+    Returns:
+        ``max |RᵀR − I|``; 0 for an exact rotation, about ``2ε`` for ``R (I + E)`` with
+        symmetric ``E`` of entries ``ε``.
+    """
+    R = np.asarray(R, dtype=np.float64)[:3, :3]
+    return float(np.abs(R.T @ R - np.eye(3)).max())
+
+
+def orthonormalize_pose(T: np.ndarray[Any, Any]) -> np.ndarray[Any, Any]:
+    """The rigid transform nearest to ``T``: rotation projected onto SO(3), translation kept.
+
+    The rotation is the orthogonal polar factor ``U Vᵀ`` of ``R = U Σ Vᵀ`` (the nearest rotation
+    in the Frobenius norm), with the sign of the last singular direction chosen so that
+    ``det = +1``. The last row becomes exactly ``[0, 0, 0, 1]``.
+
+    Args:
+        T: A 4x4 pose whose rotation block has ``det > 0`` (what ``Pose4x4`` guarantees).
+
+    Returns:
+        A new float64 4x4 array whose rotation is orthonormal to round-off (about 1e-15).
+    """
+    T = np.asarray(T, dtype=np.float64)
+    U, _, Vt = np.linalg.svd(T[:3, :3])
+    if np.linalg.det(U @ Vt) < 0.0:  # only for det(R) <= 0, which Pose4x4 refuses
+        U[:, 2] = -U[:, 2]
+    out = np.eye(4)
+    out[:3, :3] = U @ Vt
+    out[:3, 3] = T[:3, 3]
+    return out
+
+
 def _from_array(value: Any) -> Any:
     return value.tolist() if isinstance(value, np.ndarray) else value
 
 
-def _check_rigid(rows: list[list[float]]) -> list[list[float]]:
+def _owner(info: ValidationInfo) -> str:
+    """``" of keyframe <id>"`` when the model holding the pose has a valid ``keyframe_id``."""
+    data = getattr(info, "data", None)
+    kf = data.get("keyframe_id") if isinstance(data, dict) else None
+    return f" of keyframe {kf}" if isinstance(kf, int) else ""
+
+
+def _check_rigid(rows: list[list[float]], info: ValidationInfo) -> list[list[float]]:
     T = np.asarray(rows, dtype=np.float64)
     if not np.isfinite(T).all():
         raise value_error("pose contains non-finite values")
     if np.abs(T[3] - (0.0, 0.0, 0.0, 1.0)).max() > LAST_ROW_TOL:
         raise value_error(f"last row must be [0, 0, 0, 1], got {rows[3]}")
-    R = T[:3, :3]
-    err = float(np.abs(R.T @ R - np.eye(3)).max())
+    err = rotation_error(T)
     if err > ROTATION_TOL:
-        raise value_error(f"rotation not orthonormal (error {err:.3g} > {_sci(ROTATION_TOL)})")
-    det = float(np.linalg.det(R))
+        raise value_error(
+            f"rotation{_owner(info)} not orthonormal "
+            f"(error {err:.3g} > tolerance {_sci(ROTATION_TOL)})"
+        )
+    det = float(np.linalg.det(T[:3, :3]))
     if det <= 0.0:
         raise value_error(f"rotation is a reflection (det(R) = {det:.3g} <= 0)")
+    # The rows are kept as sent (a message is a faithful copy of its payload); the receiver
+    # re-orthonormalises where it converts them to its own types (orthonormalize_pose).
     return rows
 
 
@@ -57,7 +126,10 @@ Pose4x4 = Annotated[
 """A rigid 4x4 homogeneous transform as nested lists (rows), e.g. ``T_W_C``.
 
 Rules: finite; last row ``[0, 0, 0, 1]`` within ``LAST_ROW_TOL``; rotation orthonormal within
-``ROTATION_TOL``; ``det(R) > 0``. A 4x4 numpy array is accepted as input.
+``ROTATION_TOL`` (1e-2, measured by :func:`rotation_error`); ``det(R) > 0``. A 4x4 numpy
+array is accepted as input. The value is kept as sent: receivers re-orthonormalise it with
+:func:`orthonormalize_pose` before use. A refusal names the field, the measured error and the
+tolerance (and the keyframe id when the model has a ``keyframe_id`` field before the pose).
 """
 
 

@@ -170,7 +170,8 @@ class RenderRequest(WireMessage):
     """Render the map from a camera."""
 
     T_W_C: Pose4x4
-    """Camera-to-world pose to render from."""
+    """Camera-to-world pose to render from; rotation orthonormal within ``ROTATION_TOL`` (1e-2),
+    re-orthonormalised by the service."""
 
     intrinsics: IntrinsicsMsg
     """Camera; ``width``/``height`` set the image size (≤ ``MAX_RENDER_SIDE``)."""

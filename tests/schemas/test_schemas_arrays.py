@@ -15,14 +15,19 @@ from schema_samples import pose
 from ngm_schemas import (
     ALLOWED_DTYPES,
     MAX_ARRAY_BYTES,
+    ROTATION_TOL,
     ArraySpec,
     FrameMsg,
+    GraphUpdateMsg,
     NDArrayMsg,
     SchemaError,
     WireModel,
     decode,
+    encode,
+    orthonormalize_pose,
     pose_from_numpy,
     pose_to_numpy,
+    rotation_error,
 )
 
 
@@ -159,7 +164,60 @@ def test_pose_not_orthonormal() -> None:
     T = pose(0.0)
     T[0, 1] = 0.2
     err = _pose_error(T.tolist())
-    assert str(err) == "T_W_C: rotation not orthonormal (error 0.2 > 1e-3)"
+    assert str(err) == "T_W_C: rotation not orthonormal (error 0.2 > tolerance 1e-2)"
+
+
+def _loosened(eps: float, seed: int = 0) -> np.ndarray:
+    """``pose() R (I + E)`` with a random general ``E`` scaled to orthonormality error ``eps``."""
+    E = np.random.default_rng(seed).uniform(-1.0, 1.0, (3, 3))
+    E *= eps / np.abs(E + E.T).max()
+    T = pose()
+    T[:3, :3] = T[:3, :3] @ (np.eye(3) + E)
+    return T
+
+
+@pytest.mark.parametrize("eps", [4e-4, 9e-3])
+def test_pose_within_rotation_tol_is_accepted_as_sent(eps: float) -> None:
+    T = _loosened(eps)
+    assert rotation_error(T) == pytest.approx(eps, rel=0.02)
+    msg = decode(encode(FrameMsg(frame_index=0, timestamp_s=0.0, T_W_C=T)), FrameMsg)
+    np.testing.assert_array_equal(pose_to_numpy(msg.T_W_C), T)  # kept as sent
+    P = orthonormalize_pose(pose_to_numpy(msg.T_W_C))  # what the receiver uses
+    assert rotation_error(P) < 1e-12 and np.linalg.det(P[:3, :3]) == pytest.approx(1.0)
+    np.testing.assert_array_equal(P[:3, 3], T[:3, 3])
+    np.testing.assert_array_equal(P[3], [0.0, 0.0, 0.0, 1.0])
+
+
+def test_pose_beyond_rotation_tol_names_the_error_and_tolerance() -> None:
+    assert ROTATION_TOL == 1e-2
+    T = _loosened(2e-2)
+    err = _pose_error(T.tolist())
+    assert err.field == "T_W_C"
+    assert (
+        err.reason == f"rotation not orthonormal (error {rotation_error(T):.3g} > tolerance 1e-2)"
+    )
+
+
+def test_graph_pose_beyond_rotation_tol_names_the_keyframe() -> None:
+    good, bad = pose().tolist(), _loosened(2e-2).tolist()
+    measured = f"error {rotation_error(np.array(bad)):.3g} > tolerance 1e-2"
+    obj = {
+        "schema_version": 1,
+        "seq": 1,
+        "poses": [{"keyframe_id": 3, "T_W_C": good}, {"keyframe_id": 17, "T_W_C": bad}],
+    }
+    with pytest.raises(SchemaError) as info:
+        decode(msgpack.packb(obj), GraphUpdateMsg)
+    assert str(info.value) == f"poses.1.T_W_C: rotation of keyframe 17 not orthonormal ({measured})"
+
+
+def test_orthonormalize_pose_is_the_nearest_rotation() -> None:
+    T = pose()
+    S = np.array([[1.0, 2.0, 0.5], [2.0, -1.0, 0.3], [0.5, 0.3, 0.2]]) * 1e-3
+    loose = T.copy()
+    loose[:3, :3] = T[:3, :3] @ (np.eye(3) + S)  # symmetric: scale and shear, no rotation
+    np.testing.assert_allclose(orthonormalize_pose(loose), T, atol=1e-5)
+    np.testing.assert_allclose(orthonormalize_pose(T), T, atol=1e-15)
 
 
 def test_pose_scaled_rotation() -> None:
