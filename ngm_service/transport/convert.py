@@ -2,6 +2,11 @@
 
 Arrays from the wire are read-only views over the payload; they are copied here so that the
 map may keep or write them (and torch does not warn about non-writable buffers).
+
+Every pose is re-orthonormalised here (``_pose``): the schema accepts rotations within
+``ngm_schemas.ROTATION_TOL`` of orthonormal, as real SLAM systems send them, and the domain
+only ever sees exact rotations, so that its inverses by transposition stay exact and errors do
+not grow as it composes poses.
 """
 
 from __future__ import annotations
@@ -26,6 +31,7 @@ from ngm_schemas import (
     SdfReply,
     SdfRequest,
     StatusReply,
+    orthonormalize_pose,
     pose_to_numpy,
 )
 from ngm_service.core.types import (
@@ -41,36 +47,42 @@ from ngm_service.engine import EngineEvent, EngineStatus
 Bounds = tuple[tuple[float, float, float], tuple[float, float, float]]
 
 
+def _pose(rows: list[list[float]]) -> np.ndarray:
+    """A validated wire pose -> float64 4x4 with the nearest orthonormal rotation."""
+    return orthonormalize_pose(pose_to_numpy(rows))
+
+
 def intrinsics_from_wire(msg: IntrinsicsMsg) -> Intrinsics:
     """Wire intrinsics -> domain intrinsics."""
     return Intrinsics(msg.fx, msg.fy, msg.cx, msg.cy, msg.width, msg.height)
 
 
 def keyframe_from_wire(msg: KeyframeMsg) -> Keyframe:
-    """A validated ``KeyframeMsg`` -> ``Keyframe`` (images copied, depth in metres)."""
+    """A validated ``KeyframeMsg`` -> ``Keyframe`` (images copied, depth in metres, pose
+    re-orthonormalised)."""
     return Keyframe(
         keyframe_id=msg.keyframe_id,
         timestamp_s=msg.timestamp_s,
         rgb=np.array(msg.rgb.to_numpy(), dtype=np.uint8),
         depth_m=np.array(msg.depth_m(), dtype=np.float32),
         intrinsics=intrinsics_from_wire(msg.intrinsics),
-        T_W_C=pose_to_numpy(msg.T_W_C),
+        T_W_C=_pose(msg.T_W_C),
     )
 
 
 def graph_from_wire(msg: GraphUpdateMsg) -> GraphUpdate:
-    """A validated ``GraphUpdateMsg`` -> ``GraphUpdate``."""
+    """A validated ``GraphUpdateMsg`` -> ``GraphUpdate`` (poses re-orthonormalised)."""
     return GraphUpdate(
         seq=msg.seq,
-        poses_W_C={p.keyframe_id: pose_to_numpy(p.T_W_C) for p in msg.poses},
+        poses_W_C={p.keyframe_id: _pose(p.T_W_C) for p in msg.poses},
         removed=tuple(msg.removed),
         edges=tuple((e.from_id, e.to_id, e.kind) for e in msg.edges),
     )
 
 
 def frame_from_wire(msg: FrameMsg) -> tuple[np.ndarray, float]:
-    """A ``FrameMsg`` -> (T_W_C, timestamp_s)."""
-    return pose_to_numpy(msg.T_W_C), msg.timestamp_s
+    """A validated ``FrameMsg`` -> (T_W_C re-orthonormalised, timestamp_s)."""
+    return _pose(msg.T_W_C), msg.timestamp_s
 
 
 def points_from_wire(msg: SdfRequest) -> np.ndarray:
@@ -87,8 +99,8 @@ def mesh_args_from_wire(msg: MeshRequest) -> tuple[float, Bounds | None]:
 
 
 def render_args_from_wire(msg: RenderRequest) -> tuple[np.ndarray, Intrinsics]:
-    """(T_W_C, intrinsics) of a ``RenderRequest``."""
-    return pose_to_numpy(msg.T_W_C), intrinsics_from_wire(msg.intrinsics)
+    """(T_W_C re-orthonormalised, intrinsics) of a ``RenderRequest``."""
+    return _pose(msg.T_W_C), intrinsics_from_wire(msg.intrinsics)
 
 
 def sdf_to_wire(res: SdfResult, map_version: int) -> SdfReply:

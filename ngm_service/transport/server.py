@@ -17,12 +17,13 @@ from __future__ import annotations
 import logging
 import queue
 import threading
+import time
 from collections.abc import Callable
 from typing import Any
 
 import zenoh
 
-from ngm_schemas import ENCODING, FrameMsg, MapKeys, decode, encode
+from ngm_schemas import ENCODING, FrameMsg, MapKeys, SchemaError, decode, encode
 from ngm_service.core.errors import NotReady, Overloaded
 from ngm_service.engine import EngineEvent, MappingEngine, SetFramePose
 from ngm_service.transport import convert
@@ -34,6 +35,8 @@ logger = logging.getLogger(__name__)
 
 Handler = Callable[[bytes], bytes]
 _EVENT_QUEUE = 64
+_FRAME_WARN_S = 10.0
+"""Least seconds between two warnings about invalid frame poses."""
 
 
 class NgmServer:
@@ -63,6 +66,7 @@ class NgmServer:
         self._events: queue.Queue[EngineEvent | None] = queue.Queue(_EVENT_QUEUE)
         self._token: Any = None
         self._closed = threading.Event()
+        self._frame_warned_s = float("-inf")
 
     def routes(self) -> dict[str, tuple[Handler, int]]:
         """Key -> (handler, receive threads)."""
@@ -146,10 +150,29 @@ class NgmServer:
                 return
             try:
                 msg = decode(sample.payload.to_bytes(), FrameMsg)
+            except SchemaError as exc:  # e.g. a rotation beyond ROTATION_TOL: drop it
+                self._invalid_frame(exc)
+                continue
+            try:
                 T_W_C, timestamp_s = convert.frame_from_wire(msg)
                 self.engine.submit(SetFramePose(T_W_C, timestamp_s))
-            except (Overloaded, NotReady, ValueError) as exc:  # best effort: drop it
+            except (Overloaded, NotReady) as exc:  # best effort: drop it
                 logger.debug("frame pose dropped: %s", exc)
+            except Exception:  # a frame pose is never worth this thread
+                logger.exception("frame pose dropped")
+
+    def _invalid_frame(self, exc: SchemaError) -> None:
+        """Log a refused frame pose: a warning at most every ``_FRAME_WARN_S``, else debug.
+
+        A front-end with a broken pose sends one per frame; a warning for each would flood
+        the log, none at all would hide why its frames never count.
+        """
+        now = time.monotonic()
+        if now - self._frame_warned_s >= _FRAME_WARN_S:
+            self._frame_warned_s = now
+            logger.warning("frame pose dropped (invalid): %s", exc)
+        else:
+            logger.debug("frame pose dropped (invalid): %s", exc)
 
     def on_event(self, event: EngineEvent) -> None:
         """Engine callback (worker thread): queue the event, drop it if the queue is full."""

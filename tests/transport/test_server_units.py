@@ -113,3 +113,32 @@ def test_keyframe_and_graph_convert_to_domain_types() -> None:
     )
     assert upd.seq == 2 and upd.removed == (1,) and upd.edges == ((1, 3, "loop"),)
     np.testing.assert_allclose(upd.poses_W_C[3], T)
+
+
+def test_every_pose_is_re_orthonormalised_at_the_boundary() -> None:
+    from ngm_schemas import FrameMsg, RenderRequest, rotation_error
+
+    rng = np.random.default_rng(0)
+    T = np.eye(4)
+    T[:3, 3] = (1.0, 2.0, 3.0)
+    E = rng.uniform(-1.0, 1.0, (3, 3))
+    T[:3, :3] += E * 4e-4 / np.abs(E + E.T).max()  # off orthonormal by 4e-4, as real files are
+    assert rotation_error(T) > 3e-4
+    K = {"fx": 5.0, "fy": 5.0, "cx": 2.5, "cy": 1.5, "width": 6, "height": 4}
+    kf = convert.keyframe_from_wire(
+        KeyframeMsg(
+            keyframe_id=3,
+            timestamp_s=0.0,
+            T_W_C=T,
+            rgb=np.zeros((4, 6, 3), np.uint8),
+            depth=np.ones((4, 6), np.float32),
+            intrinsics=K,
+        )
+    )
+    upd = convert.graph_from_wire(GraphUpdateMsg(seq=1, poses=[{"keyframe_id": 3, "T_W_C": T}]))
+    frame, _ = convert.frame_from_wire(FrameMsg(frame_index=0, timestamp_s=0.0, T_W_C=T))
+    render, _ = convert.render_args_from_wire(RenderRequest(T_W_C=T, intrinsics=K))
+    for P in (kf.T_W_C, upd.poses_W_C[3], frame, render):
+        assert rotation_error(P) < 1e-12 and np.linalg.det(P[:3, :3]) > 0
+        np.testing.assert_array_equal(P[:3, 3], T[:3, 3])
+        np.testing.assert_allclose(P[:3, :3], T[:3, :3], atol=1e-3)
