@@ -85,6 +85,43 @@ def inv(T: np.ndarray) -> np.ndarray:
     return out
 
 
+def nearest_rotation(R: np.ndarray) -> np.ndarray:
+    """The rotations nearest (Frobenius norm) to ``[..., 3, 3]`` matrices: ``U Vᵀ`` of their SVD.
+
+    The sign of the last singular direction is chosen so that every result has ``det = +1``.
+    A matrix ``R (I + E)`` with symmetric ``E`` maps back to ``R`` itself: the projection
+    removes the scale and shear that round-off or loosely normalised files leave, not rotation.
+
+    Args:
+        R: ``[..., 3, 3]`` matrices, e.g. rotations that drifted from orthonormal.
+
+    Returns:
+        ``[..., 3, 3]`` float64 rotations, orthonormal to round-off (about 1e-15).
+    """
+    R = np.asarray(R, dtype=np.float64)
+    U, _, Vt = np.linalg.svd(R)
+    sign = np.sign(np.linalg.det(U @ Vt))  # -1 only where R is (near) a reflection
+    U[..., :, 2] *= sign[..., None]
+    return U @ Vt
+
+
+def orthonormalize(T: np.ndarray) -> np.ndarray:
+    """Nearest rigid transforms to ``[..., 4, 4]`` poses: rotation re-orthonormalised
+    (:func:`nearest_rotation`), translation kept, last row ``[0, 0, 0, 1]``.
+
+    Apply it to the result of every composition that is kept and composed again (odometry,
+    tracking, optimiser output): a product of rotations is orthonormal only to the precision
+    of its factors, so without it the error grows with the length of the chain, and
+    :func:`inv` (a transpose) is then no longer the inverse.
+    """
+    T = np.asarray(T, dtype=np.float64)
+    out = np.zeros_like(T)
+    out[..., :3, :3] = nearest_rotation(T[..., :3, :3])
+    out[..., :3, 3] = T[..., :3, 3]
+    out[..., 3, 3] = 1.0
+    return out
+
+
 def skew(w: np.ndarray) -> np.ndarray:
     """``[..., 3, 3]`` cross-product matrices of ``[..., 3]`` vectors."""
     w = np.asarray(w, dtype=np.float64)

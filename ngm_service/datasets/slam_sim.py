@@ -18,6 +18,13 @@ Model (all from the dataset's poses, no image is read while simulating):
   every keyframe pose: the ground truth (``correction="gt"``), or a pose-graph optimisation of the
   drifted odometry edges plus the exact loop edge, first keyframe fixed (``correction="pgo"``).
   Later keyframes continue from the corrected estimate.
+* Rigidity: every pose the simulator computes (odometry composition, drift perturbation,
+  tracking, PGO output) is re-orthonormalised (``se3.orthonormalize``), and relative motions are
+  taken between the nearest rigid ground-truth poses. Recordings ship rotations orthonormal only
+  to a few 1e-4; composed as they are, that error (and round-off) would grow with the length of
+  the sequence past what the service accepts. Poses the simulator passes through unchanged (the
+  first keyframe, the ground truth of ``correction="gt"``) are sent as the dataset has them, and
+  later poses compose onto their nearest rigid pose (what the service stores for them).
 """
 
 from __future__ import annotations
@@ -30,7 +37,7 @@ import numpy as np
 from ngm_service.datasets.base import Dataset
 from ngm_service.datasets.events import FrameEvent, GraphUpdateEvent, PlannedKeyframe, Timeline
 from ngm_service.datasets.pose_graph import PoseEdge, optimize_pose_graph
-from ngm_service.datasets.se3 import inv, rotation_angle_deg, so3_exp
+from ngm_service.datasets.se3 import inv, orthonormalize, rotation_angle_deg, so3_exp
 
 
 @dataclass(frozen=True)
@@ -120,6 +127,7 @@ def simulate_slam(dataset: Dataset, cfg: SlamSimConfig | None = None) -> Timelin
     if cfg.correction not in ("gt", "pgo"):
         raise ValueError(f"correction must be 'gt' or 'pgo', got {cfg.correction!r}")
     G = np.asarray(dataset.poses_W_C, dtype=np.float64)
+    G_rigid = orthonormalize(G)  # inv() is a transpose: exact only for orthonormal rotations
     n = len(G)
     stamps = getattr(dataset, "timestamps_s", None)
     stamps = np.arange(n) / 30.0 if stamps is None else np.asarray(stamps, dtype=np.float64)
@@ -138,7 +146,7 @@ def simulate_slam(dataset: Dataset, cfg: SlamSimConfig | None = None) -> Timelin
     up = up / np.linalg.norm(up)
 
     plan: list = []
-    est: dict[int, np.ndarray] = {}  # current estimate of every keyframe pose
+    est: dict[int, np.ndarray] = {}  # current (rigid) estimate of every keyframe pose
     edges: list[tuple[int, int, str]] = []
     kf_pos = {f: n_k for n_k, f in enumerate(kfs)}
     last_kf, seq = None, 0
@@ -146,9 +154,10 @@ def simulate_slam(dataset: Dataset, cfg: SlamSimConfig | None = None) -> Timelin
         if t in kf_pos:
             k = kf_pos[t]
             if last_kf is None:
-                D = G[t].copy()
+                D = G[t].copy()  # sent as the dataset has it
+                est[t] = G_rigid[t].copy()
             else:
-                step = inv(G[last_kf]) @ G[t]
+                step = inv(G_rigid[last_kf]) @ G_rigid[t]
                 D = est[last_kf] @ step
                 L = float(np.linalg.norm(step[:3, 3]))
                 yaw = np.radians(cfg.drift_yaw_deg_per_m) * L * s[k]
@@ -156,19 +165,20 @@ def simulate_slam(dataset: Dataset, cfg: SlamSimConfig | None = None) -> Timelin
                 e = cfg.drift_trans_m_per_m * L * (u[k] - 0.7 * u_v)
                 D[:3, :3] = so3_exp(up * yaw) @ D[:3, :3]
                 D[:3, 3] = D[:3, 3] + e
+                D = orthonormalize(D)  # composed again at the next keyframe: keep it rigid
+                est[t] = D
                 edges.append((last_kf, t, "odom"))
-            est[t] = D
             plan.append(PlannedKeyframe(t, t, D.copy(), G[t].copy()))
             if t == loop:
                 seq += 1
-                plan.append(_loop_update(G, kfs[: k + 1], est, edges, cfg, seq))
+                plan.append(_loop_update(G, G_rigid, kfs[: k + 1], est, edges, cfg, seq))
             last_kf = t
-        T_track = est[last_kf] @ inv(G[last_kf]) @ G[t]
+        T_track = orthonormalize(est[last_kf] @ inv(G_rigid[last_kf]) @ G_rigid[t])
         plan.append(FrameEvent(t, float(stamps[t]), T_track))
     return Timeline(dataset, plan, n)
 
 
-def _loop_update(G, kf_ids, est, edges, cfg, seq) -> GraphUpdateEvent:
+def _loop_update(G, G_rigid, kf_ids, est, edges, cfg, seq) -> GraphUpdateEvent:
     loop_id = kf_ids[-1]
     candidates = kf_ids[: max(0, len(kf_ids) - cfg.min_loop_gap)]
     if not candidates:
@@ -177,7 +187,8 @@ def _loop_update(G, kf_ids, est, edges, cfg, seq) -> GraphUpdateEvent:
     partner = candidates[int(np.argmin(dist))]
     edges.append((partner, loop_id, "loop"))
     if cfg.correction == "gt":
-        corrected = {f: G[f].copy() for f in kf_ids}
+        corrected = {f: G[f].copy() for f in kf_ids}  # sent as the dataset has them
+        rigid = {f: G_rigid[f].copy() for f in kf_ids}
     else:
         idx = {f: i for i, f in enumerate(kf_ids)}
         init = np.array([est[f] for f in kf_ids])
@@ -190,12 +201,14 @@ def _loop_update(G, kf_ids, est, edges, cfg, seq) -> GraphUpdateEvent:
                 sig_r = max(np.radians(cfg.drift_yaw_deg_per_m) * step, 1e-5)
                 pe.append(PoseEdge(idx[a], idx[b], Z, 1.0 / sig_t, 1.0 / sig_r))
             else:
-                Z = inv(G[a]) @ G[b]
+                Z = inv(G_rigid[a]) @ G_rigid[b]
                 w_r = 1.0 / np.radians(cfg.loop_sigma_deg)
                 pe.append(PoseEdge(idx[a], idx[b], Z, 1.0 / cfg.loop_sigma_m, w_r))
         opt = optimize_pose_graph(init, pe, fixed=(0,))
+        opt = orthonormalize(opt)  # LM steps compose onto the initial poses
         corrected = {f: opt[i] for i, f in enumerate(kf_ids)}
-    est.update(corrected)
+        rigid = corrected
+    est.update(rigid)
     return GraphUpdateEvent(
         seq=seq, poses={f: T.copy() for f, T in corrected.items()}, removed=[], edges=list(edges)
     )
