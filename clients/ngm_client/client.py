@@ -233,7 +233,8 @@ class NgmClient:
             depth: float32 metres ``[H, W]`` (0 = missing), or uint16 with ``depth_scale``.
             intrinsics: ``IntrinsicsMsg``, a dict or any object with fx, fy, cx, cy, width,
                 height.
-            T_W_C: 4x4 camera-to-world pose (OpenCV camera).
+            T_W_C: 4x4 camera-to-world pose (OpenCV camera); its rotation must be orthonormal
+                within ``ngm_schemas.ROTATION_TOL`` (1e-2), the service re-orthonormalises it.
             timestamp_s: Capture time.
             depth_scale: Units per metre of uint16 depth (e.g. 1000).
             timeout_s: Timeout of each attempt.
@@ -271,7 +272,8 @@ class NgmClient:
 
         Args:
             seq: Monotonic update number (dedupe key).
-            poses_W_C: keyframe id -> new 4x4 camera-to-world pose.
+            poses_W_C: keyframe id -> new 4x4 camera-to-world pose (rotation orthonormal within
+                ``ngm_schemas.ROTATION_TOL``, re-orthonormalised by the service).
             removed: Keyframe ids dropped from the graph.
             edges: ``(from_id, to_id, kind)`` with kind odometry, loop or covisibility.
             timeout_s: Timeout of each attempt.
