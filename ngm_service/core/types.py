@@ -159,3 +159,8 @@ class MapStatus:
     """Keyframes whose images were spilled to disk (``storage.keyframe_ram_mb``)."""
     keyframe_spill_mb: float = 0.0
     """Size of the spill files on disk, MiB."""
+    field_steps_min: int = 0
+    """Fewest optimiser steps any live field has had (0 without fields): a field needs on the
+    order of 100 before its surface is in place, so this says how converged the map is."""
+    field_steps_median: float = 0.0
+    """Median optimiser steps per live field (0 without fields)."""

@@ -370,6 +370,7 @@ class Mapper:
     def status(self) -> MapStatus:
         """Counters for status replies."""
         kf = self.store.stats()
+        steps = self.bank.iterations[self.bank.alive_ids()].cpu().numpy()
         return MapStatus(
             keyframes=len(self.store),
             fields=int(self.bank.alive.sum()),
@@ -381,6 +382,8 @@ class Mapper:
             keyframes_in_ram=kf.keyframes_in_ram,
             keyframes_spilled=kf.keyframes_spilled,
             keyframe_spill_mb=kf.spill_mb,
+            field_steps_min=int(steps.min()) if len(steps) else 0,
+            field_steps_median=float(np.median(steps)) if len(steps) else 0.0,
         )
 
     def keyframe_ids(self) -> list[int]:

@@ -186,6 +186,8 @@ def status_to_wire(st: EngineStatus, **service: Any) -> StatusReply:
         memory=memory,
         uptime_s=max(0.0, st.uptime_s),
         last_graph_seq=m.last_graph_seq,
+        field_steps_min=m.field_steps_min,
+        field_steps_median=m.field_steps_median,
         **{"warnings": list(st.warnings), **service},
     )
 

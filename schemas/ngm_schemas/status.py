@@ -71,6 +71,12 @@ class StatusReply(WireMessage):
     last_graph_seq: NonNegInt | None = None
     """``seq`` of the last applied graph update, if any."""
 
+    field_steps_min: NonNegInt = 0
+    """Fewest training steps any field has had (0 without fields, or from an older service)."""
+
+    field_steps_median: NonNegFloat = 0.0
+    """Median training steps per field (0 without fields, or from an older service)."""
+
     warnings: list[Annotated[str, Field(max_length=1024)]] = Field(default=[], max_length=100)
     """Current warnings for operators."""
 
