@@ -1,4 +1,5 @@
-"""``ngm-bench``: benchmarks of the method and the service (``quality``, ``query``, ``loop``)."""
+"""``ngm-bench``: benchmarks of the method and the service (``live``, ``suite``, ``quality``,
+``query``, ``loop``, ``speed``, ``scale``)."""
 
 from __future__ import annotations
 
@@ -7,9 +8,11 @@ import json
 import sys
 from pathlib import Path
 
+from ngm_service.bench.live import add_live_parser
 from ngm_service.bench.loop import add_loop_parser
 from ngm_service.bench.scale import add_scale_parser
 from ngm_service.bench.speed import add_speed_parser
+from ngm_service.bench.suite import add_suite_parser
 
 NOT_IMPLEMENTED: tuple[str, ...] = ()
 EXIT_NOT_IMPLEMENTED = 3
@@ -91,6 +94,8 @@ def build_parser() -> argparse.ArgumentParser:
     add_speed_parser(sub)
     add_scale_parser(sub)
     add_loop_parser(sub)
+    add_live_parser(sub)
+    add_suite_parser(sub)
     for name in NOT_IMPLEMENTED:
         s = sub.add_parser(name, help="not implemented yet")
         s.add_argument("rest", nargs=argparse.REMAINDER)
@@ -103,7 +108,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.command in NOT_IMPLEMENTED:
         print(f"ngm-bench {args.command}: not implemented yet", file=sys.stderr)
         return EXIT_NOT_IMPLEMENTED
-    if args.command in ("speed", "scale", "loop"):
+    if args.command in ("speed", "scale", "loop", "live", "suite"):
         return args.run(args)
     if args.command == "query":
         return _query(args)

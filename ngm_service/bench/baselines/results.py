@@ -88,14 +88,14 @@ def _jsonable(obj: Any) -> Any:
     raise TypeError(f"not JSON serialisable: {type(obj).__name__}")
 
 
-def _strict(obj: Any) -> Any:
+def strict_json(obj: Any) -> Any:
     """``obj`` with NaN and infinite floats replaced by None (strict JSON has neither)."""
     if isinstance(obj, float):
         return obj if math.isfinite(obj) else None
     if isinstance(obj, dict):
-        return {k: _strict(v) for k, v in obj.items()}
+        return {k: strict_json(v) for k, v in obj.items()}
     if isinstance(obj, list):
-        return [_strict(v) for v in obj]
+        return [strict_json(v) for v in obj]
     return obj
 
 
@@ -138,7 +138,7 @@ def append_result(
     full.setdefault("machine", machine_info())
     full.setdefault("timestamp", now)
     # Round-trip now so a non-serialisable record fails before the file is touched.
-    full = _strict(json.loads(json.dumps(full, default=_jsonable)))
+    full = strict_json(json.loads(json.dumps(full, default=_jsonable)))
     dir_fd = os.open(path.parent, os.O_RDONLY)  # flock on the folder: no lock file left behind
     try:
         fcntl.flock(dir_fd, fcntl.LOCK_EX)

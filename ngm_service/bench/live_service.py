@@ -1,0 +1,158 @@
+"""A real ``ngm-service serve`` subprocess for the live benchmarks, always cleaned up.
+
+The service runs exactly as a user starts it (``python -m ngm_service serve`` of this
+interpreter, continuous mode, its own embedded Zenoh router on a free loopback port), with
+stdout and stderr in ``service.log`` of a fresh temporary folder. Use it as a context manager:
+leaving the block (normally, on an exception or on Ctrl-C) stops the process, with SIGINT first
+(a clean shutdown), then SIGKILL if it does not exit in time. On failure the log is kept and its
+tail is printed.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import ctypes
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+START_TIMEOUT_S = 180.0
+"""Longest wait for the service to answer status as ready (torch import, numba compile)."""
+STOP_TIMEOUT_S = 30.0
+"""Longest wait for a clean shutdown before SIGKILL."""
+_PR_SET_PDEATHSIG = 1
+
+
+def free_loopback_port() -> int:
+    """A TCP port free on 127.0.0.1 right now (tiny race: the service binds it a moment later)."""
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def _die_with_parent() -> None:
+    # Linux: SIGTERM the service if the benchmark process dies without running its finally
+    # (SIGKILL, OOM), so no orphan keeps training on the shared cores. Best effort elsewhere.
+    with contextlib.suppress(Exception):
+        ctypes.CDLL("libc.so.6", use_errno=True).prctl(_PR_SET_PDEATHSIG, signal.SIGTERM)
+
+
+class ServiceProcess:
+    """``ngm-service serve`` in a subprocess, stopped when the ``with`` block ends.
+
+    Args:
+        profile: Settings profile (``--profile``).
+        config: Extra settings YAML (``--config``), or None.
+        log: Progress callback (one line per stage), or None.
+        extra_args: More ``serve`` arguments.
+    """
+
+    def __init__(
+        self,
+        profile: str = "cpu",
+        config: Path | None = None,
+        log: Callable[[str], None] | None = None,
+        extra_args: tuple[str, ...] = (),
+    ) -> None:
+        self.endpoint = f"tcp/127.0.0.1:{free_loopback_port()}"
+        self.tmp = Path(tempfile.mkdtemp(prefix="ngm-live-"))
+        self.log_path = self.tmp / "service.log"
+        self._log = log or (lambda _msg: None)
+        cmd = [sys.executable, "-m", "ngm_service", "serve", "--profile", profile]
+        if config is not None:
+            cmd += ["--config", str(config)]
+        self.cmd = [*cmd, "--mode", "continuous", "--listen", self.endpoint, *extra_args]
+        self.proc: subprocess.Popen[bytes] | None = None
+        self.exit_code: int | None = None
+        """The service's exit code once stopped (0: clean shutdown)."""
+
+    def __enter__(self) -> ServiceProcess:
+        self.start()
+        return self
+
+    def __exit__(self, exc_type: Any, exc: Any, tb: Any) -> None:
+        self.stop(failed=exc_type is not None)
+
+    def start(self) -> None:
+        """Launch the process (returns at once; :meth:`connect` waits for readiness)."""
+        with self.log_path.open("wb") as out:  # the child keeps its own descriptor
+            self.proc = subprocess.Popen(
+                self.cmd,
+                stdout=out,
+                stderr=subprocess.STDOUT,
+                stdin=subprocess.DEVNULL,
+                preexec_fn=_die_with_parent if sys.platform == "linux" else None,
+            )
+        self._log(f"service starting (pid {self.proc.pid}, {self.endpoint}, log {self.log_path})")
+
+    def connect(self, timeout_s: float = START_TIMEOUT_S) -> Any:
+        """Connect a client and wait until the service reports ready.
+
+        Returns:
+            ``(client, first ready status)``; close the client before leaving the block.
+
+        Raises:
+            RuntimeError: The process exited, or was not ready within ``timeout_s``.
+        """
+        from ngm_client import NgmClient, NgmError
+
+        deadline = time.monotonic() + timeout_s
+        client = None
+        try:
+            while True:
+                self._check_alive()
+                remaining = deadline - time.monotonic()
+                if remaining <= 0:
+                    raise RuntimeError(f"service not ready after {timeout_s:.0f} s")
+                try:  # short waits, so that a process that died is noticed at once
+                    if client is None:
+                        client = NgmClient.connect(
+                            self.endpoint, connect_timeout_s=min(2.0, remaining), timeout_s=30.0
+                        )
+                    return client, client.wait_until_ready(min(2.0, remaining))
+                except NgmError:
+                    continue
+        except BaseException:
+            if client is not None:
+                client.close()
+            raise
+
+    def _check_alive(self) -> None:
+        if self.proc is not None and self.proc.poll() is not None:
+            raise RuntimeError(f"the service exited with code {self.proc.returncode}")
+
+    def stop(self, failed: bool = False) -> None:
+        """Stop the process (SIGINT, then SIGKILL); keep and show the log when ``failed``."""
+        proc = self.proc
+        if proc is not None and proc.poll() is None:
+            proc.send_signal(signal.SIGINT)
+            try:
+                proc.wait(STOP_TIMEOUT_S)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait(10)
+        code = None if proc is None else proc.returncode
+        self.exit_code = code
+        if failed:
+            print(self.tail(), file=sys.stderr)
+            print(f"ngm-service log kept in {self.log_path} (exit code {code})", file=sys.stderr)
+        elif code not in (0, None):
+            # The numbers are taken by then; an unclean exit is worth a look, not a failure.
+            self._log(f"note: service exit code {code} at shutdown (log {self.log_path})")
+        else:
+            shutil.rmtree(self.tmp, ignore_errors=True)
+
+    def tail(self, lines: int = 40) -> str:
+        """The last ``lines`` lines of the service log."""
+        try:
+            text = self.log_path.read_text(errors="replace")
+        except OSError:
+            return "(no service log)"
+        return "\n".join(["--- ngm-service log (tail) ---", *text.splitlines()[-lines:]])
