@@ -148,6 +148,25 @@ def _fill(results: Path) -> None:
     append_result("speed", _speed_record(), results)
     append_result("query", _query_record(), results)
     append_result("scale", _scale_record(), results)
+    append_result("live", _live_record(), results)
+    summary = {"scenes": 1, "min_f1_5cm": 0.62, "min_f1_5cm_scene": "apartment2-seed0"}
+    summary |= {"min_f1_5cm_settled": 0.81, "min_f1_5cm_settled_scene": "apartment2-seed0"}
+    summary |= {"min_tsdf_f1_5cm": 0.97, "min_tsdf_f1_5cm_scene": "apartment2-seed0"}
+    summary |= {"wall_s": 150.0, "budget_s": 1800.0, "skipped": [], "failed": []}
+    summary["skipped"] = [{"scene": "office0", "reason": "data absent: ../shared/data/x"}]
+    append_result("live_suite", summary, results)
+
+
+def _live_record() -> dict:
+    """A ``live`` record with the fields the report reads (values made up)."""
+    rec = {"method": "ours", "scene": "synthetic:apartment?rooms=2", "poses": "drift-closed"}
+    rec |= {"suite_scene": "apartment2-seed0", "profile": "cpu", "device": "cpu", "rate": 30.0}
+    rec |= {"frames": 300, "end_f1_5cm": 0.62, "settled_f1_5cm": 0.81, "end_mesh_s": 14.5}
+    rec |= {"end_iterations": 185, "settled_iterations": 300, "settle_s": 10.0}
+    rec |= {"end_field_steps_median": 11.5, "end_field_steps_min": 2}
+    rec |= {"settled_field_steps_median": 20.0, "settled_field_steps_min": 9}
+    rec |= {"map_mib_per_m2": 1.25, "tsdf": {"f1_5cm": 0.97, "f1_5cm_ghosted": 0.71}}
+    return rec
 
 
 def test_empty_results_say_not_run_yet_and_do_not_crash(tmp_path: Path) -> None:
@@ -160,7 +179,8 @@ def test_empty_results_say_not_run_yet_and_do_not_crash(tmp_path: Path) -> None:
     for command in ("ngm-bench query --connect ENDPOINT", "ngm-bench scale"):
         assert f"_Not run yet: `{command}`._" in text
     assert "_Not run yet: `bash benchmarks/gpu_check.sh`._" in text
-    assert text.count("Not run yet") == 6
+    assert "_Not run yet: `ngm-bench suite --json`._" in text
+    assert text.count("Not run yet") == 7
     assert "no GPU was lent" in text
     assert (tmp_path / "docs" / "benchmarks.md").read_text() == text
     assert not list((tmp_path / "docs" / "img").glob("*.png"))
@@ -185,6 +205,13 @@ def test_full_report_has_tables_provenance_and_plots(tmp_path: Path) -> None:
     assert "`ngm-bench quality --profile cpu`" in text and "- Machine: " in text
     assert "; device: cpu" in text and "Not run yet" in text  # GPU check only
     assert text.count("Not run yet") == 1 and "no GPU was lent" in text
+    # live: first, one row per scene, the suite's worst scene and what it skipped
+    assert text.index("## Live: what a user sees") < text.index("## Quality")
+    assert (
+        "| apartment2-seed0 | drift-closed | 30 | 300 | 0.62 | 0.81 | 0.97 (ghosted 0.71) | 14.5"
+        " | 185 → 300 | 12 (2) → 20 (9) | 1.25 | 10 |" in text
+    )
+    assert "1 scenes in 2.5 min (budget 30 min)" in text and "Skipped office0" in text
     # loop closure: F1 of the three methods, then ours immediate vs TSDF vs single field
     assert (
         "| synthetic:apartment?frames=31 | cpu | 0.93 | 0.61 | 0.9 | 0.92 (40 steps) | 0.7 | 0.4"
