@@ -97,6 +97,10 @@ class CompiledOrEager:
             torch._dynamo.mark_dynamic(args[0], 0)
         return args
 
+    def compiling(self) -> bool:
+        """True while a background compile started so far is still running."""
+        return any(t.is_alive() for t in self._threads)
+
     def wait(self, timeout_s: float | None = None) -> None:
         """Block until the background compiles started so far have finished."""
         for t in list(self._threads):

@@ -159,6 +159,8 @@ class EngineStatus:
         uptime_s: Seconds since the engine started.
         training: Whether the worker trained within the last second.
         warnings: Operator warnings (e.g. device memory nearly full: keyframes refused).
+        warming: Kernels are still compiling in the background (the service is not at full
+            speed yet; status reports it not ready).
     """
 
     map: MapStatus
@@ -169,6 +171,7 @@ class EngineStatus:
     uptime_s: float
     training: bool
     warnings: tuple[str, ...] = ()
+    warming: bool = False
 
 
 def device_memory_mb(device: str) -> tuple[float, float] | None:

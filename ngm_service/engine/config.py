@@ -60,6 +60,9 @@ class EngineConfig(BaseModel):
     before it is acknowledged, and replay the log tail after the newest checkpoint at start."""
     checkpoint_on_shutdown: bool = True
     """Write a checkpoint on a clean shutdown when a data dir is set."""
+    warm_up_max_s: float = Field(300.0, ge=0)
+    """Status reports the service ready only once the kernels compiled at start are done
+    (training and queries at full speed), but at the latest this long after the start."""
     memory_high_water: float = Field(0.92, gt=0.0, le=1.0)
     """Fraction of the device's memory (GPU memory on cuda, RAM on cpu) in use at which new
     keyframes are refused with BUSY and status carries a warning, instead of running out."""

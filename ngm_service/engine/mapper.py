@@ -153,6 +153,16 @@ class Mapper:
             self._warm = True
             return time.perf_counter() - t0
 
+    def warm_up_training(self) -> None:
+        """Start the background compiles of the training step now (see ``Trainer.warm_up``)."""
+        self.trainer.warm_up()
+
+    @property
+    def warming(self) -> bool:
+        """True while background compiles of training or query kernels are running: the
+        service works meanwhile, eager and slower, and reports itself not ready yet."""
+        return self.trainer.compiling()
+
     # ------------------------------------------------------------------ ingest
     def add_keyframe(self, kf: Keyframe) -> IngestResult:
         """Store a keyframe, create the fields it needs, and make it the current frame."""

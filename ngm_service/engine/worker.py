@@ -150,14 +150,24 @@ class Worker:
                 self._lanes.wake.wait(self.idle_wait_s())
 
     def _start_warm_up(self) -> None:
-        """Start the query compiles now, not at the first query (never fatal)."""
-        warm_up = getattr(self.mapper, "warm_up_queries", None)
-        if warm_up is None:
-            return
-        try:
-            warm_up()
-        except Exception:  # queries run eager (or retry the warm-up) instead
-            logger.exception("query warm-up failed")
+        """Start the query and training compiles now, not at the first query or keyframe
+        (never fatal: what did not compile runs eager)."""
+        for name in ("warm_up_queries", "warm_up_training"):
+            warm_up = getattr(self.mapper, name, None)
+            if warm_up is None:
+                continue
+            try:
+                warm_up()
+            except Exception:  # queries and training run eager (or compile later) instead
+                logger.exception("%s failed", name)
+
+    @property
+    def warming(self) -> bool:
+        """Background compiles started at start still run (at most ``engine.warm_up_max_s``
+        after the start: a compile that hangs must not keep the service unready)."""
+        if time.monotonic() - self.started_s > self._cfg.warm_up_max_s:
+            return False
+        return bool(getattr(self.mapper, "warming", False))
 
     def turn(self, *, train: bool = True) -> bool:
         """One turn of the loop (see the module doc).
@@ -386,6 +396,7 @@ class Worker:
             iterations_per_s=rate,
             uptime_s=time.monotonic() - self.started_s,
             training=bool(self.step_times) and now - self.step_times[-1] < 1.0,
+            warming=self.warming,
         )
 
     def _run_ingest(self, cmd: Command) -> Any:

@@ -224,6 +224,10 @@ class Encoding(ABC):
         self._train_fn.wait(timeout_s)
         self._infer_fn.wait(timeout_s)
 
+    def compiling(self) -> bool:
+        """True while a background compile is still running."""
+        return self._train_fn.compiling() or self._infer_fn.compiling()
+
     @property
     def compile_active(self) -> bool:
         """True while the compiled encoding is in use (false after a fallback)."""

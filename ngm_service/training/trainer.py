@@ -153,6 +153,41 @@ class Trainer:
             points=B * R * S,
         )
 
+    def warm_up(self) -> None:
+        """Start the background compiles of the training step for its batch shape now (not at
+        the first keyframe), on a synthetic batch through free slot 0; nothing is updated
+        (parameters, moments, step counts and the sampler's generator stay as they are)."""
+        if self.bank.cfg.encoding.compile == "off":
+            return
+        c, dev = self.cfg, self.device
+        B, R, S = c.fields_per_step, c.rays_per_field, c.uniform_samples + c.depth_samples
+        ids = torch.zeros(B, dtype=torch.long, device=self.bank.device)
+        r = self.bank.radius_m
+        near = torch.full((B, R), 0.1, device=dev)
+        far = torch.full((B, R), 0.1 + 2 * r, device=dev)
+        l_s = torch.linspace(0.1, 0.1 + 2 * r, S, device=dev).expand(B, R, S).contiguous()
+        centre = self.bank.centers_W()[0].to(dev)
+        p_W = (centre + torch.linspace(-r, r, R * S, device=dev)[:, None]).expand(B, R * S, 3)
+        batch = RayBatch(
+            field_ids=ids,
+            field_valid=torch.ones(B, dtype=torch.bool, device=dev),
+            ray_valid=torch.ones(B, R, dtype=torch.bool, device=dev),
+            near=near,
+            far=far,
+            l_obs=torch.full((B, R), r, device=dev),
+            z_per_l=torch.ones(B, R, device=dev),
+            rgb=torch.full((B, R, 3), 0.5, device=dev),
+            l_s=l_s,
+            p_W=p_W.contiguous(),
+        )
+        leaves = leaf_params(self.bank, ids)
+        out = self.bank.forward(ids, batch.p_W, leaves).reshape(B, R, S, 4)
+        self._losses(out, *batch_tensors(batch))  # starts the compiles; the result is dropped
+
+    def compiling(self) -> bool:
+        """True while a background compile of the step (encoding, losses) is running."""
+        return self.bank.encoding.compiling() or self._losses.compiling()
+
     def wait_compiled(self, timeout_s: float | None = None) -> None:
         """Block until background compiles (encoding, losses) have finished (benchmarks)."""
         self.bank.encoding.wait_compiled(timeout_s)

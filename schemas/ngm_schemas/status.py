@@ -30,7 +30,8 @@ class StatusReply(WireMessage):
     """Version of the service package."""
 
     ready: bool
-    """The service answers queries (map loaded, engine running)."""
+    """The service answers queries at full speed: map loaded, engine running and the kernels it
+    compiles at start ready (meanwhile it works, eager and slower)."""
 
     device: str = Field(max_length=64)
     """Compute device, e.g. ``"cuda:0"`` or ``"cpu"``."""
