@@ -3,7 +3,8 @@
 Each turn of the loop does, in this order:
 
 1. every waiting fast query (SDF, status), each checked against its deadline;
-2. the re-fusion of one field whose prior a graph update left stale (``map.prior_upkeep``);
+2. the re-fusion of one field whose prior a graph update left stale (``map.prior_upkeep``;
+   training waits for the last of them, ingest does not);
 3. one unit of the current slow query (a band of a rendered view, a mesh extraction);
 4. then one ingest command (keyframe, graph update, frame pose, save, reset), or else
 5. one training step, except within ``query_grace_s`` of the last query (so that a client's
@@ -181,9 +182,11 @@ class Worker:
         busy = False if self.concurrent_queries else self._serve_fast()
         if busy:
             self.note_query()
-        busy |= self._upkeep_one()
-        busy |= self._slow_unit()
+        repairing = self._upkeep_one()
+        busy |= repairing | self._slow_unit()
         if self._lockstep is None and not self._training_overdue(train) and self._ingest_one():
+            return True
+        if repairing:  # the map matches the graph again before training goes on (~1 s)
             return True
         if self._lockstep is not None and not train:
             self._finish_lockstep()
@@ -286,9 +289,10 @@ class Worker:
 
     def _slow_unit(self) -> bool:
         if self._slow is None:
-            if self._lanes.ingest.qsize():
+            if self._lanes.ingest.qsize() or getattr(self.mapper, "prior_stale", 0):
                 # read your writes: a mesh or render starts once the keyframes and graph
-                # updates acknowledged before it are in the map (ingest drains in ~0.1 s each)
+                # updates acknowledged before it are in the map (ingest drains in ~0.1 s
+                # each), and the priors a graph update left stale are fused again (~20 ms each)
                 return False
             try:
                 cmd = self._lanes.slow.get_nowait()
