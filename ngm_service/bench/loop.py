@@ -10,7 +10,11 @@ training steps after each keyframe, as ``ngm-bench quality``), into:
 (b) our map with the drifted poses -> F1 just before the closure (``f1_drifted``), right after
     ``Mapper.apply_graph_update`` with no training (``f1_after_update``, its wall time
     ``update_apply_ms`` and the fields moved), and after ``--steps-after`` more steps
-    (``f1_after_steps``, taking ``after_steps_s`` of training);
+    (``f1_after_steps``, taking ``after_steps_s`` of training). With the explicit prior
+    (``map.prior``) the update moves every field at once and the priors whose contributors
+    moved relative to them are then fused again, as the service does before it serves the next
+    mesh and before training goes on: ``f1_after_move`` is the moved map before that,
+    ``f1_after_update`` after it (``prior_refused_fields`` in ``prior_refuse_s``);
 (c) Open3D TSDF at ``--tsdf-voxel``: fused with the drifted poses, ghosted after the update
     (``f1_ghosted``), then fully re-integrated with the corrected poses (``f1_reintegrated``,
     ``reintegrate_s`` = integration + extraction, best of ``--tsdf-repeats``);

@@ -203,6 +203,15 @@ def _map(
     return run
 
 
+def _refuse_all(mapper: Any) -> float:
+    """Fuse every prior the update left stale again, as the service does before it serves the
+    next mesh or render and before training goes on; returns the seconds it took."""
+    t0 = time.perf_counter()
+    while mapper.maintain_prior(8):
+        pass
+    return time.perf_counter() - t0
+
+
 def _apply_update(mapper: Any, sc: LoopScenario) -> Any:
     from ngm_service.core.types import GraphUpdate
 
@@ -231,6 +240,11 @@ def run_ours(ctx: LoopContext, sc: LoopScenario) -> dict[str, Any]:
     train_s, f1 = run.train_s, run.f1
     res = _apply_update(mapper, sc)
     log(f"ours: graph update moved {len(res.fields_moved)} fields in {res.apply_s * 1e3:.2f} ms")
+    stale = mapper.prior_stale
+    f1_moved = ev.mapper_f1(mapper, sc.loop_id) if stale else None
+    refuse_s = _refuse_all(mapper)
+    if stale:
+        log(f"ours: moved F1 {f1_moved:.4f}; {stale} stale priors fused again in {refuse_s:.2f} s")
     f1_after = ev.mapper_f1(mapper, sc.loop_id)
     after_s = _train(mapper, ctx.steps_after)
     f1_steps = ev.mapper_f1(mapper, sc.loop_id)
@@ -244,6 +258,10 @@ def run_ours(ctx: LoopContext, sc: LoopScenario) -> dict[str, Any]:
         "steps_after": ctx.steps_after,
         "after_steps_s": after_s,
         "ratio_after_update_vs_gt": f1_after / f1_gt if f1_gt > 0 else None,
+        "f1_after_move": f1_moved if stale else f1_after,
+        "ratio_after_move_vs_gt": (f1_moved if stale else f1_after) / f1_gt if f1_gt > 0 else None,
+        "prior_refused_fields": stale,
+        "prior_refuse_s": refuse_s,
         "train_s": train_s,
         "gt_train_s": gt_train_s,
         "fields": mapper.status().fields,

@@ -42,7 +42,7 @@ def march(volume: np.ndarray, block: np.ndarray, grid: mb.Grid) -> Block:
     filled = np.where(observed, volume, np.float32(1.0))
     try:
         verts, faces, _n, _v = marching_cubes(
-            filled, level=0.0, gradient_direction="descent", mask=observed
+            filled, level=0.0, gradient_direction="descent", mask=_whole_cubes(observed)
         )
     except RuntimeError:  # no crossing inside the observed cubes
         return empty
@@ -50,6 +50,23 @@ def march(volume: np.ndarray, block: np.ndarray, grid: mb.Grid) -> Block:
         return empty
     verts_idx = verts.astype(np.float64) + block[None, :].astype(np.float64) * grid.cells
     return Block(verts_idx, faces.astype(np.int64), np.empty((len(verts), 3), np.uint8))
+
+
+def _whole_cubes(observed: np.ndarray) -> np.ndarray:
+    """Cube mask for ``marching_cubes``: true at a cube's far corner when all eight corners are
+    observed. scikit-image (0.25) marches the cube with origin ``(i, j, k)`` when
+    ``mask[i + 1, j + 1, k + 1]`` holds, whatever the other corners: a cube between the
+    negative band behind a wall and unobserved space (filled as free) would otherwise make a
+    phantom surface there (a third of the vertices of a fused box room)."""
+    o = observed
+    whole = np.ones(tuple(n - 1 for n in o.shape), bool)
+    for i in (0, 1):
+        for j in (0, 1):
+            for k in (0, 1):
+                whole &= o[i : o.shape[0] - 1 + i, j : o.shape[1] - 1 + j, k : o.shape[2] - 1 + k]
+    mask = np.zeros_like(o)
+    mask[1:, 1:, 1:] = whole
+    return mask
 
 
 def finish_blocks(
