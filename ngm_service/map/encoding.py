@@ -148,7 +148,7 @@ class Encoding(ABC):
         # Index maths and gather compiled as one function (one kernel, no eager round trip of
         # the vertex rows and weights). Training keeps them for the backward scatter;
         # inference gathers from the unstacked per-vertex lists and never returns them. The
-        # table's length is symbolic (the whole bank's tables, which grow by doubling, or a
+        # table's length is symbolic (the whole bank's tables, which grow by half, or a
         # training batch's rows).
         kw = {"background": bg, "dynamic_first_dim": True}
         self._train_fn = CompiledOrEager(
