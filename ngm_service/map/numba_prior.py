@@ -40,10 +40,55 @@ def _update_voxel(tsdf, weight, rgb, cweight, lin, s, near, image, vi, ui, wmax,
         cweight[lin] = np.uint8(min(cw + 1, wmax))
 
 
+_BLOCK = 8
+"""Grid points per edge of the blocks that fusion culls as a whole."""
+
+
+@njit(inline="always")
+def _block_visible(R, x0, y0, z0, m0, m1, m2, radius, spacing, fx, fy, cx, cy, W, H, dmin,
+                   tau, tile, tiles_max):  # fmt: skip
+    """False when a block of grid points cannot change: behind the camera, outside the image,
+    over pixels without valid depth, or wholly more than tau behind the deepest surface seen
+    over its footprint (``tiles_max``: deepest valid depth of each ``tile``-pixel tile)."""
+    u0, u1, v0, v1 = np.inf, -np.inf, np.inf, -np.inf
+    zmin = np.inf
+    unbounded = False
+    for c in range(8):
+        px = -radius + _F32(x0 + (m0 - 1) * (c >> 2)) * spacing
+        py = -radius + _F32(y0 + (m1 - 1) * ((c >> 1) & 1)) * spacing
+        pz = -radius + _F32(z0 + (m2 - 1) * (c & 1)) * spacing
+        zc = R[2, 0] * px + R[2, 1] * py + R[2, 2] * pz + R[2, 3]
+        zmin = min(zmin, zc)
+        if not zc > dmin:
+            unbounded = True  # a corner at or behind the near plane: any pixel may be hit
+            continue
+        xc = R[0, 0] * px + R[0, 1] * py + R[0, 2] * pz + R[0, 3]
+        yc = R[1, 0] * px + R[1, 1] * py + R[1, 2] * pz + R[1, 3]
+        u, v = fx * xc / zc + cx, fy * yc / zc + cy
+        u0, u1, v0, v1 = min(u0, u), max(u1, u), min(v0, v), max(v1, v)
+    if unbounded:
+        if u1 < u0:  # every corner behind the near plane: nothing in the block is in front
+            return False
+        u0, u1, v0, v1 = -1.0, np.float64(W), -1.0, np.float64(H)
+    # the box of the corners' projections holds every point's projection (convex hull)
+    ua, ub = max(0, np.int64(np.floor(u0))), min(W - 1, np.int64(np.ceil(u1)))
+    va, vb = max(0, np.int64(np.floor(v0))), min(H - 1, np.int64(np.ceil(v1)))
+    if ua > ub or va > vb:
+        return False
+    deepest = _F32(0.0)
+    for ty in range(va // tile, vb // tile + 1):
+        for tx in range(ua // tile, ub // tile + 1):
+            deepest = max(deepest, tiles_max[ty, tx])
+    return deepest > 0 and zmin <= deepest + tau
+
+
 @njit(parallel=True, nogil=True, boundscheck=False, cache=True)
-def fuse(tsdf, weight, rgb, cweight, slots, T_C_F, intr, depth, image,
+def fuse(tsdf, weight, rgb, cweight, slots, T_C_F, intr, depth, image, tiles_max, tile,
          n, spacing, radius, tau, dmin, dmax, wmax, use_color, counts):  # fmt: skip
     """Fuse one depth image into the grids of fields ``slots`` (projective TSDF).
+
+    Blocks of ``_BLOCK``^3 grid points that cannot change are skipped as a whole (most of a
+    field behind a wall, or outside the view: 2.4x faster on a four-room apartment).
 
     Args:
         tsdf, weight: int16 / uint8 flat ``[C * n^3]`` grids (updated in place).
@@ -51,47 +96,56 @@ def fuse(tsdf, weight, rgb, cweight, slots, T_C_F, intr, depth, image,
         slots: int64 ``[m]`` distinct slots; T_C_F: float32 ``[m, 3, 4]`` camera from field.
         intr: float32 ``[4]`` fx, fy, cx, cy; depth: float32 ``[H, W]`` (0 = missing);
             image: uint8 ``[H, W, 3]``.
+        tiles_max, tile: float32 deepest valid depth of every ``tile`` x ``tile`` pixels.
         n, spacing, radius: grid points per axis, their spacing and the field radius.
         tau, dmin, dmax: truncation and valid depth range, metres; wmax: weight cap.
-        counts: int64 ``[m * n]`` written: updated grid points per (field, x slice).
+        counts: int64 ``[m * blocks]`` written: updated grid points per (field, block).
     """
     H, W = depth.shape
     fx, fy, cx, cy = intr[0], intr[1], intr[2], intr[3]
     inv_tau = _F32(1.0) / tau
-    for item in prange(slots.shape[0] * n):
-        j = item // n
-        x = item % n
+    nb = (n + _BLOCK - 1) // _BLOCK
+    per_field = nb * nb * nb
+    for item in prange(slots.shape[0] * per_field):
+        j, b = item // per_field, item % per_field
+        x0, y0, z0 = (b // (nb * nb)) * _BLOCK, ((b // nb) % nb) * _BLOCK, (b % nb) * _BLOCK
+        m0, m1, m2 = min(_BLOCK, n - x0), min(_BLOCK, n - y0), min(_BLOCK, n - z0)
         f = slots[j]
         R = T_C_F[j]
-        px = -radius + _F32(x) * spacing
+        counts[item] = 0
+        if not _block_visible(R, x0, y0, z0, m0, m1, m2, radius, spacing, fx, fy, cx, cy, W,
+                              H, dmin, tau, tile, tiles_max):  # fmt: skip
+            continue
         hits = 0
-        for y in range(n):
-            py = -radius + _F32(y) * spacing
-            row = ((f * n + x) * n + y) * n
-            for z in range(n):
-                pz = -radius + _F32(z) * spacing
-                zc = R[2, 0] * px + R[2, 1] * py + R[2, 2] * pz + R[2, 3]
-                if not zc > dmin:
-                    continue
-                xc = R[0, 0] * px + R[0, 1] * py + R[0, 2] * pz + R[0, 3]
-                yc = R[1, 0] * px + R[1, 1] * py + R[1, 2] * pz + R[1, 3]
-                uf = np.floor(fx * xc / zc + cx + _F32(0.5))
-                vf = np.floor(fy * yc / zc + cy + _F32(0.5))
-                if not (uf >= 0 and uf < W and vf >= 0 and vf < H):
-                    continue
-                ui, vi = np.int64(uf), np.int64(vf)
-                d = depth[vi, ui]
-                if not (d > dmin and d <= dmax):
-                    continue
-                sdf = d - zc
-                if sdf < -tau:
-                    continue
-                s = min(_F32(1.0), sdf * inv_tau)
-                _update_voxel(
-                    tsdf, weight, rgb, cweight, row + z, s, abs(sdf) < tau, image, vi, ui,
-                    wmax, use_color,
-                )  # fmt: skip
-                hits += 1
+        for x in range(x0, x0 + m0):
+            px = -radius + _F32(x) * spacing
+            for y in range(y0, y0 + m1):
+                py = -radius + _F32(y) * spacing
+                row = ((f * n + x) * n + y) * n
+                for z in range(z0, z0 + m2):
+                    pz = -radius + _F32(z) * spacing
+                    zc = R[2, 0] * px + R[2, 1] * py + R[2, 2] * pz + R[2, 3]
+                    if not zc > dmin:
+                        continue
+                    xc = R[0, 0] * px + R[0, 1] * py + R[0, 2] * pz + R[0, 3]
+                    yc = R[1, 0] * px + R[1, 1] * py + R[1, 2] * pz + R[1, 3]
+                    uf = fx * xc / zc + cx + _F32(0.5)
+                    vf = fy * yc / zc + cy + _F32(0.5)
+                    if not (uf >= 0 and uf < W and vf >= 0 and vf < H):
+                        continue
+                    ui, vi = np.int64(uf), np.int64(vf)  # truncation = floor for u, v >= 0
+                    d = depth[vi, ui]
+                    if not (d > dmin and d <= dmax):
+                        continue
+                    sdf = d - zc
+                    if sdf < -tau:
+                        continue
+                    s = min(_F32(1.0), sdf * inv_tau)
+                    _update_voxel(
+                        tsdf, weight, rgb, cweight, row + z, s, abs(sdf) < tau, image, vi, ui,
+                        wmax, use_color,
+                    )  # fmt: skip
+                    hits += 1
         counts[item] = hits
 
 

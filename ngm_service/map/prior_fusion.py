@@ -121,7 +121,8 @@ def _fuse_numba(
     except ImportError:
         return None
     m, n = slots.numel(), prior.n
-    counts = np.zeros(m * n, np.int64)
+    nb = -(-n // numba_prior._BLOCK)
+    counts = np.zeros(m * nb**3, np.int64)
     one = np.zeros(1, np.uint8)
     f32 = np.float32
     numba_prior.fuse(
@@ -134,6 +135,7 @@ def _fuse_numba(
         np.array([intr.fx, intr.fy, intr.cx, intr.cy], f32),
         depth,
         image,
+        *_depth_tiles(depth, depth_range_m),
         n,
         f32(prior.spacing_m),
         f32(prior.radius_m),
@@ -144,7 +146,22 @@ def _fuse_numba(
         prior.color,
         counts,
     )
-    return counts.reshape(m, n).sum(axis=1)
+    return counts.reshape(m, -1).sum(axis=1)
+
+
+_TILE = 8
+"""Pixels per edge of the depth tiles the fusion kernel culls blocks with."""
+
+
+def _depth_tiles(depth: np.ndarray, depth_range_m: tuple[float, float]) -> tuple[np.ndarray, int]:
+    """float32 ``[ceil(H / 8), ceil(W / 8)]`` deepest valid depth of each 8 x 8 tile (0: none),
+    and the tile size."""
+    H, W = depth.shape
+    valid = (depth > depth_range_m[0]) & (depth <= depth_range_m[1])
+    d = np.zeros((-(-H // _TILE) * _TILE, -(-W // _TILE) * _TILE), np.float32)
+    d[:H, :W] = np.where(valid, depth, 0.0)
+    tiles = d.reshape(d.shape[0] // _TILE, _TILE, d.shape[1] // _TILE, _TILE).max(axis=(1, 3))
+    return np.ascontiguousarray(tiles, np.float32), _TILE
 
 
 def grid_points_F(prior: FieldPrior) -> Tensor:
