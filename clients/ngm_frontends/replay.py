@@ -156,6 +156,8 @@ def _pace(t_start: float, due_s: float) -> None:
 
 
 def _parser() -> argparse.ArgumentParser:
+    from ngm_service.datasets.slam_sim import FRONTEND_KEYFRAME_ROT_DEG, FRONTEND_KEYFRAME_TRANS_M
+
     p = argparse.ArgumentParser(
         prog="ngm-replay",
         description="Stream a dataset with simulated SLAM events (keyframes, drift, loop "
@@ -173,7 +175,19 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--rate", type=float, default=None, help="frame rate to pace at, Hz")
     p.add_argument("--mesh-out", default=None, help="write the final mesh (PLY) here")
     p.add_argument("--voxel-size", type=float, default=0.02, help="mesh voxel size, metres")
-    p.add_argument("--keyframe-every", type=int, default=10)
+    p.add_argument("--keyframe-every", type=int, default=10, help="a keyframe every N frames")
+    p.add_argument(
+        "--keyframe-trans",
+        type=float,
+        default=FRONTEND_KEYFRAME_TRANS_M,
+        help="also a keyframe once the camera moved this far since the last one, m (0: off)",
+    )
+    p.add_argument(
+        "--keyframe-rot",
+        type=float,
+        default=FRONTEND_KEYFRAME_ROT_DEG,
+        help="also a keyframe once the camera turned this much, degrees (0: off)",
+    )
     p.add_argument("--drift-trans", type=float, default=0.02, help="metres per metre")
     p.add_argument("--drift-yaw", type=float, default=None, help="degrees per metre")
     p.add_argument("--correction", choices=["gt", "pgo"], default="gt")
@@ -188,6 +202,8 @@ def _timeline(args: argparse.Namespace) -> Any:
 
     kw: dict[str, Any] = {
         "keyframe_every": args.keyframe_every,
+        "keyframe_trans_m": args.keyframe_trans or None,
+        "keyframe_rot_deg": args.keyframe_rot or None,
         "seed": args.seed,
         "drift_trans_m_per_m": args.drift_trans,
         "correction": args.correction,

@@ -30,6 +30,7 @@ from ngm_service.bench.baselines.results import strict_json
 from ngm_service.bench.live_scenario import LiveScenario, prepare_scenario
 from ngm_service.bench.live_tsdf import METRIC_KEYS
 from ngm_service.bench.quality import _Progress
+from ngm_service.datasets.slam_sim import FRONTEND_KEYFRAME_ROT_DEG, FRONTEND_KEYFRAME_TRANS_M
 
 MESH_VOXEL_M = 0.02
 MESH_TIMEOUT_S = 600.0
@@ -44,6 +45,18 @@ def add_live_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--profile", default="cpu", help="settings profile of the service")
     p.add_argument("--config", type=Path, default=None, help="extra settings YAML (service)")
     p.add_argument("--keyframe-every", type=int, default=10, help="a keyframe every N frames")
+    p.add_argument(
+        "--keyframe-trans",
+        type=_threshold,
+        default=FRONTEND_KEYFRAME_TRANS_M,
+        help="also a keyframe once the camera moved this far, m (0: off)",
+    )
+    p.add_argument(
+        "--keyframe-rot",
+        type=_threshold,
+        default=FRONTEND_KEYFRAME_ROT_DEG,
+        help="also a keyframe once the camera turned this much, degrees (0: off)",
+    )
     p.add_argument("--seed", type=int, default=0, help="SLAM drift seed and evaluation seed")
     p.add_argument("--samples", type=int, default=200_000, help="surface samples per mesh")
     p.add_argument("--tsdf-voxel", type=float, default=0.02, help="TSDF baseline voxel, m")
@@ -51,6 +64,12 @@ def add_live_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--results-dir", type=Path, default=None, help="default benchmarks/results")
     p.add_argument("--no-record", action="store_true", help="do not append to the results file")
     p.add_argument("--quiet", action="store_true", help="no progress on stderr")
+
+
+def _threshold(text: str) -> float | None:
+    """A keyframe threshold; 0 turns it off (None)."""
+    value = float(text)
+    return value if value > 0 else None
 
 
 def add_live_parser(sub: Any) -> None:
@@ -162,7 +181,10 @@ def run_live(args: argparse.Namespace) -> dict[str, Any]:
     log = _Progress(args.quiet)
     t_start = time.perf_counter()
     with ServiceProcess(args.profile, args.config, log) as svc:
-        sc = prepare_scenario(args.scene, args.poses, args.keyframe_every, args.seed)
+        sc = prepare_scenario(
+            args.scene, args.poses, args.keyframe_every, args.seed,
+            args.keyframe_trans, args.keyframe_rot,
+        )  # fmt: skip
         log(f"{args.scene}: {len(sc.keyframes)} keyframe images loaded in {sc.load_s:.1f} s")
         t_ready = time.perf_counter()
         ngm, ready = svc.connect()
@@ -223,6 +245,8 @@ def _record(args: Any, sc: LiveScenario, run: dict, ready: Any, evaluate: Any) -
         "frames": sc.n_frames,
         "keyframes": len(sc.keyframes),
         "keyframe_every": args.keyframe_every,
+        "keyframe_trans_m": args.keyframe_trans,
+        "keyframe_rot_deg": args.keyframe_rot,
         "seed": args.seed,
         "settle_s": args.settle_s,
         "samples": args.samples,

@@ -35,8 +35,19 @@ class LiveScenario:
     load_s: float
 
 
-def prepare_scenario(spec: str, poses: str, keyframe_every: int, seed: int) -> LiveScenario:
+def prepare_scenario(
+    spec: str,
+    poses: str,
+    keyframe_every: int,
+    seed: int,
+    keyframe_trans_m: float | None = None,
+    keyframe_rot_deg: float | None = None,
+) -> LiveScenario:
     """Open ``spec``, simulate the SLAM front-end and load every keyframe image.
+
+    Keyframes: every ``keyframe_every`` frames and whenever the camera moved
+    ``keyframe_trans_m`` or turned ``keyframe_rot_deg`` since the last one (None: no such
+    threshold).
 
     Raises:
         ValueError: The scene has no GT mesh, or ``poses`` is unknown.
@@ -52,6 +63,8 @@ def prepare_scenario(spec: str, poses: str, keyframe_every: int, seed: int) -> L
     if poses == "gt":
         cfg = SlamSimConfig(
             keyframe_every=keyframe_every,
+            keyframe_trans_m=keyframe_trans_m,
+            keyframe_rot_deg=keyframe_rot_deg,
             seed=seed,
             drift_trans_m_per_m=0.0,
             drift_yaw_deg_per_m=0.0,
@@ -63,6 +76,8 @@ def prepare_scenario(spec: str, poses: str, keyframe_every: int, seed: int) -> L
         gap = max(1, min(SlamSimConfig.min_loop_gap, n_kf // 2))  # short test scenes
         cfg = SlamSimConfig(
             keyframe_every=keyframe_every,
+            keyframe_trans_m=keyframe_trans_m,
+            keyframe_rot_deg=keyframe_rot_deg,
             seed=seed,
             loop_frame=n - 1,
             min_loop_gap=gap,

@@ -39,6 +39,15 @@ from ngm_service.datasets.events import FrameEvent, GraphUpdateEvent, PlannedKey
 from ngm_service.datasets.pose_graph import PoseEdge, optimize_pose_graph
 from ngm_service.datasets.se3 import inv, orthonormalize, rotation_angle_deg, so3_exp
 
+FRONTEND_KEYFRAME_TRANS_M = 0.3
+"""View-change keyframe threshold of the reference front-ends (``ngm-replay``, ``ngm-bench
+live``): a keyframe also when the camera moved this far since the last one."""
+FRONTEND_KEYFRAME_ROT_DEG = 10.0
+"""... or turned this much. Visual SLAM front-ends insert keyframes on view change, not only by
+time: a fast turn between two every-10th frames shows surfaces no keyframe sees (measured on a
+four-room apartment at GT poses: keyframes every 10 frames F1 0.949, completion 0.912; with these
+thresholds 56 instead of 30 keyframes, F1 0.968, completion 0.948)."""
+
 
 @dataclass(frozen=True)
 class SlamSimConfig:
