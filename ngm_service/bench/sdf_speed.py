@@ -43,7 +43,9 @@ def sdf_speed(
     mapper = Mapper.from_settings(settings, device)
     rng = np.random.default_rng(0)
     centres = rng.uniform((0.0, 0.0, 0.0), _BOX_M, (fields, 3)).astype(np.float32)
-    mapper.bank.add_fields(torch.from_numpy(centres), torch.zeros(fields, dtype=torch.long))
+    ids = mapper.bank.add_fields(torch.from_numpy(centres), torch.zeros(fields, dtype=torch.long))
+    if mapper.bank.prior is not None:
+        _observe_floor(mapper.bank, ids, float(_BOX_M[2]) / 2)
     warmup_s = mapper.warm_up_queries(wait=True)
     rows = []
     for n in sizes:
@@ -72,3 +74,21 @@ def sdf_speed(
         "compile_active": bool(mapper.bank.encoding.compile_active),
         "sizes": rows,
     }
+
+
+def _observe_floor(bank: Any, ids: Any, height_m: float) -> None:
+    """Fill the priors of fields ``ids`` as if fused from a plane ``z = height_m`` seen from
+    above (observed throughout), so that queries take the path of a mapped scene: a field
+    whose prior saw nothing answers every point unobserved."""
+    import torch
+
+    from ngm_service.map.prior import TSDF_SCALE
+
+    prior, n = bank.prior, bank.prior.n
+    k = torch.arange(n**3) % n  # x-major flat index: z is the fastest axis
+    z_F = k.double() * prior.spacing_m - prior.radius_m
+    for i in ids.tolist():
+        z_W = float(bank.T_W_F[i, 2, 3]) + z_F
+        s = ((z_W - height_m) / float(bank.truncation_m)).clamp(-1, 1)
+        prior.tsdf[i] = (s * TSDF_SCALE).round().to(torch.int16)
+        prior.weight[i] = 1

@@ -66,7 +66,12 @@ def pixel_rays_C(u: Tensor, v: Tensor, intr: Tensor) -> Tensor:
 
 
 def backproject_depth(
-    depth_m: Tensor, intr: Tensor, T_W_C: Tensor, min_depth_m: float, max_depth_m: float
+    depth_m: Tensor,
+    intr: Tensor,
+    T_W_C: Tensor,
+    min_depth_m: float,
+    max_depth_m: float,
+    stride: int = 1,
 ) -> Tensor:
     """World points of every valid pixel of one depth image.
 
@@ -76,12 +81,15 @@ def backproject_depth(
         T_W_C: ``[4, 4]`` camera-to-world pose.
         min_depth_m: Depth at or below this is treated as missing.
         max_depth_m: Depth above this is treated as missing.
+        stride: Only every ``stride``-th pixel along both axes (rows and columns 0, s, 2s, ...).
 
     Returns:
         ``[P, 3]`` world points, same dtype as ``T_W_C``.
     """
-    v, u = torch.nonzero((depth_m > min_depth_m) & (depth_m <= max_depth_m), as_tuple=True)
-    z = depth_m[v, u].to(T_W_C.dtype)
+    sub = depth_m[::stride, ::stride] if stride > 1 else depth_m
+    v, u = torch.nonzero((sub > min_depth_m) & (sub <= max_depth_m), as_tuple=True)
+    z = sub[v, u].to(T_W_C.dtype)
+    v, u = v * stride, u * stride
     d_C = pixel_rays_C(u.to(T_W_C.dtype), v.to(T_W_C.dtype), intr.to(T_W_C.dtype))
     return transform_points(T_W_C, d_C * z[:, None])
 

@@ -181,6 +181,7 @@ class Mapper:
             torch.from_numpy(T_W_C),
             self.map_cfg.min_depth_m,
             self.map_cfg.max_depth_m,
+            self.map_cfg.instantiation_stride,
         )
         seen = self.anchors.observed_by(T_W_C, depth, it)  # existing fields it observes
         centers = plan_fields(self.bank, points_W, self._rng)

@@ -87,3 +87,7 @@ class MapConfig(BaseModel):
     """Depth below this is treated as missing."""
     max_depth_m: float = Field(10.0, gt=0)
     """Depth above this is treated as missing."""
+    instantiation_stride: int = Field(1, ge=1, le=16)
+    """New fields are planned from every ``n``-th depth pixel along both axes (1: all, as the
+    paper). A field covers a 2 m sphere, so a 640x360 image at stride 4 (14k points) finds the
+    same cells as its 230k points, at a sixteenth of the back-projection and kd-tree cost."""

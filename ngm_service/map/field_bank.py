@@ -16,6 +16,7 @@ import torch
 from torch import Tensor
 
 from ngm_service.core.errors import IncompatibleState
+from ngm_service.core.growth import grown
 from ngm_service.map import pair_inference
 from ngm_service.map.config import MapConfig
 from ngm_service.map.encoding import make_encoding
@@ -88,9 +89,7 @@ class FieldBank:
             return
 
         def pad(t: Tensor, fill: float = 0) -> Tensor:
-            return torch.cat(
-                [t, torch.full((extra, *t.shape[1:]), fill, dtype=t.dtype, device=self.device)]
-            )
+            return grown(t, capacity, fill)
 
         self.alive = pad(self.alive, False)
         self.T_W_F = pad(self.T_W_F)

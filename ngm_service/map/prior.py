@@ -22,6 +22,7 @@ import torch
 from torch import Tensor
 
 from ngm_service.core.errors import IncompatibleState
+from ngm_service.core.growth import grown
 from ngm_service.map.config import PriorConfig
 
 TSDF_SCALE = 32767.0
@@ -81,7 +82,7 @@ class FieldPrior:
             return
 
         def pad(t: Tensor) -> Tensor:
-            return torch.cat([t, t.new_zeros((extra, *t.shape[1:]))])
+            return grown(t, capacity)
 
         self.tsdf, self.weight = pad(self.tsdf), pad(self.weight)
         self.rgb, self.color_weight = pad(self.rgb), pad(self.color_weight)

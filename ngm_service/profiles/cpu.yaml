@@ -15,6 +15,8 @@ map:
   # residual (docs/method.md "Explicit prior"): live maps complete at the end of the stream
   prior:
     enabled: true
+  # plan new fields from a quarter of the rows and columns: same fields, 1/16 of the points
+  instantiation_stride: 4
 training:
   iterations_per_frame: 5
   fields_per_step: 8

@@ -16,6 +16,7 @@ import torch
 from torch import Tensor
 
 from ngm_service.core.errors import InvalidInput, UnknownKeyframe
+from ngm_service.core.growth import grown
 from ngm_service.core.types import Keyframe
 
 DEPTH_UNIT_M = 2.5e-4
@@ -314,4 +315,4 @@ class KeyframeStore:
 
 def _pad(t: Tensor, n: int, fill: float = 0) -> Tensor:
     """``t`` with ``n`` rows of ``fill`` appended."""
-    return torch.cat([t, torch.full((n, *t.shape[1:]), fill, dtype=t.dtype, device=t.device)])
+    return grown(t, t.shape[0] + n, fill)

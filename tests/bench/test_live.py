@@ -53,6 +53,7 @@ def live_record(tmp_path_factory):
     cfg.write_text(TINY)
     argv = ["live", "--scene", SCENE, "--poses", "drift-closed", "--rate", str(RATE)]
     argv += ["--settle-s", "1", "--config", str(cfg), "--samples", "20000"]
+    argv += ["--keyframe-trans", "0", "--keyframe-rot", "0"]  # every 8th frame: 5 keyframes
     argv += ["--json", "--quiet", "--no-record", "--results-dir", str(tmp / "results")]
     out = io.StringIO()  # capsys is function-scoped; the run is shared by the module
     with pytest.MonkeyPatch.context() as mp, contextlib.redirect_stdout(out):

@@ -75,6 +75,8 @@ def test_every_endpoint_end_to_end(ngm: NgmClient, frames: list[Any]) -> None:
     ack = ngm.update_graph(1, moved, edges=[(0, 2, "loop")])
     assert (ack.kind, ack.id, ack.duplicate) == ("graph", 1, False)
 
+    # an ack means stored; the engine applies keyframes and graph updates in order, after it
+    _eventually(lambda: ngm.status().last_graph_seq == 1, timeout_s=30.0)
     pts = _surface_points(frames[0])
     res = ngm.sdf(pts, with_grad=True, with_color=True)
     assert res.sdf_m.shape == (len(pts),) and res.observed.dtype == np.bool_

@@ -79,7 +79,9 @@ def test_fusion_of_a_wall_gives_its_signed_distance() -> None:
     T_W_C, k, depth, rgb = wall_keyframe()
     T_W_F = torch.eye(4)[None].clone()
     T_W_F[0, :3, 3] = torch.tensor([0.0, 0.0, 1.5])
-    hits = prior_fusion.fuse_keyframe(p, torch.tensor([0]), T_W_F, T_W_C, k, depth, rgb, TAU, (0.05, 10.0), 7)
+    hits = prior_fusion.fuse_keyframe(
+        p, torch.tensor([0]), T_W_F, T_W_C, k, depth, rgb, TAU, (0.05, 10.0), 7
+    )
     assert hits > 0 and 7 in p.contributors[0]
     z = torch.linspace(1.2, 1.58, 40)
     p_F = torch.stack([torch.zeros(40), torch.zeros(40), z - 1.5], 1)
@@ -184,9 +186,9 @@ def test_bank_state_round_trip_and_mismatch() -> None:
     c.load_state_dict(state)
     assert torch.equal(c.prior.weight, b.prior.weight)
     assert list(c.prior.contributors[int(ids[0])]) == [9]
-    with pytest.raises(IncompatibleState, match="prior.enabled"):
+    with pytest.raises(IncompatibleState, match=r"prior\.enabled"):
         bank(prior_on=False).load_state_dict(state)
     with pytest.raises(IncompatibleState, match="points per axis"):
         bank(voxel=0.5).load_state_dict(state)
-    with pytest.raises(IncompatibleState, match="prior.enabled"):
+    with pytest.raises(IncompatibleState, match=r"prior\.enabled"):
         bank().load_state_dict(bank(prior_on=False).state_dict())

@@ -104,12 +104,24 @@ def test_torch_and_kernel_paths_agree_with_the_prior(room: Mapper) -> None:
     rng = np.random.default_rng(2)
     p = torch.from_numpy(rng.uniform(ROOM_MIN - 0.5, ROOM_MAX + 0.5, (3000, 3)).astype(np.float32))
     cfg = room.query_cfg
-    ref = blend(room.bank, FieldIndex(room.bank, kernels=False), p, cfg.model_copy(update={"cpu_kernels": False}), True)
+    ref = blend(
+        room.bank,
+        FieldIndex(room.bank, kernels=False),
+        p,
+        cfg.model_copy(update={"cpu_kernels": False}),
+        True,
+    )
     got = blend(room.bank, FieldIndex(room.bank), p, cfg, True)
     assert torch.equal(got.observed, ref.observed)
     torch.testing.assert_close(got.s, ref.s, atol=2e-5, rtol=1e-4)
     torch.testing.assert_close(got.rgb, ref.rgb, atol=2e-5, rtol=1e-4)
-    prior_ref = blend(room.bank, FieldIndex(room.bank, kernels=False), p, cfg.model_copy(update={"cpu_kernels": False}), prior_only=True)
+    prior_ref = blend(
+        room.bank,
+        FieldIndex(room.bank, kernels=False),
+        p,
+        cfg.model_copy(update={"cpu_kernels": False}),
+        prior_only=True,
+    )
     prior_got = blend(room.bank, FieldIndex(room.bank), p, cfg, prior_only=True)
     torch.testing.assert_close(prior_got.s, prior_ref.s, atol=2e-5, rtol=1e-4)
 
@@ -130,7 +142,9 @@ def test_a_graph_update_refuses_the_fields_it_made_stale() -> None:
     mapper = make_mapper()
     for kf in kfs:
         T = off @ kf.T_W_C if kf.keyframe_id % 2 else kf.T_W_C
-        mapper.add_keyframe(type(kf)(kf.keyframe_id, kf.timestamp_s, kf.rgb, kf.depth_m, kf.intrinsics, T))
+        mapper.add_keyframe(
+            type(kf)(kf.keyframe_id, kf.timestamp_s, kf.rgb, kf.depth_m, kf.intrinsics, T)
+        )
     truth = {kf.keyframe_id: kf.T_W_C for kf in kfs}
     mapper.apply_graph_update(GraphUpdate(1, truth, ()))
     assert mapper.prior_stale > 0
