@@ -90,10 +90,14 @@ def _compile() -> None:
         t0 = time.perf_counter()
         logger.info("loading or compiling the numba query kernels (~15 s the first time)")
         from ngm_service.map import numba_prior as npk
+        from ngm_service.map import numba_surface as nsf
 
         _run_tiny(nk)
-        _run_tiny_prior(npk)
-        kernels = (nk.permuto_blend, nk.knn_brute, npk.fuse, npk.prior_volumes, npk.prior_gradient)
+        _run_tiny_prior(npk, nsf)
+        kernels = (
+            nk.permuto_blend, nk.knn_brute, npk.fuse, npk.prior_volumes, npk.prior_gradient,
+            nsf.mark_surface_cells,
+        )  # fmt: skip
         for kernel in kernels:
             kernel.disable_compile()  # other signatures raise instead of compiling
         _STATE.module = nk
@@ -124,8 +128,9 @@ def _run_tiny(nk: ModuleType) -> None:
     )  # fmt: skip
 
 
-def _run_tiny_prior(npk: ModuleType) -> None:
-    """Compile the prior's kernels (``map.numba_prior``) for the types their callers pass."""
+def _run_tiny_prior(npk: ModuleType, nsf: ModuleType) -> None:
+    """Compile the prior's kernels (``map.numba_prior``, ``map.numba_surface``) for the types
+    their callers pass."""
     f32, u8, n = np.float32, np.uint8, 2
     tsdf, w = np.zeros(n**3, np.int16), np.zeros(n**3, u8)
     rgb, cw = np.zeros(3 * n**3, u8), np.zeros(n**3, u8)
@@ -139,7 +144,11 @@ def _run_tiny_prior(npk: ModuleType) -> None:
     npk.prior_volumes(
         np.zeros((1, 3), np.int64), 1, 0.5, np.zeros((1, 2), np.int64), np.zeros((1, 3)), T_W_F,
         f32(1.0), 1.5, f32(0.5), f32(10.0), f32(1e-3), f32(0.1), tsdf, w, n,
-        np.zeros((1, 2, 2, 2), f32),
+        np.ones((1, 1, 1, 1), u8), 1, np.zeros((1, 2, 2, 2), f32),
+    )  # fmt: skip
+    nsf.mark_surface_cells(
+        tsdf, w, np.zeros(1, np.int64), np.eye(4)[None], n, 1.0, 0.5, 100, 0.1, 0.5,
+        np.zeros(3, np.int64), np.ones(3, np.int64), np.zeros(1, u8),
     )  # fmt: skip
     npk.prior_gradient(
         np.zeros((1, 3), f32), np.zeros((1, 2), np.int64), np.zeros((1, 2), f32), T_W_F,
@@ -152,7 +161,7 @@ def _arg(a: np.ndarray, dtype: type) -> np.ndarray:
     return np.require(a, dtype, ["C", "W"])
 
 
-def _run(what: str, kernel: Any, *args: Any) -> bool:
+def run_kernel(what: str, kernel: Any, *args: Any) -> bool:
     """Run a kernel on the caller's thread count; False (logged once) if it refused."""
     import numba
     import torch
@@ -187,7 +196,7 @@ def knn(
     dist = np.empty((pts.shape[0], k), np.float32)
     bound = max(0.0, min(float(max_distance_m), np.sqrt(np.finfo(np.float64).max)))
     centers = _arg(centers_W, np.float64)
-    if not _run("nearest-field search", nk.knn_brute, pts, centers, bound, rows, dist):
+    if not run_kernel("nearest-field search", nk.knn_brute, pts, centers, bound, rows, dist):
         return None
     return rows, dist
 
@@ -248,7 +257,7 @@ def blend_points(
     )  # fmt: skip
     prior = _prior_arrays(bank, with_net)
     args = (_arg(p_W, np.float32), ids, dist, *_bank_arrays(bank), *scalars, *prior)
-    if not _run("query kernel", nk.permuto_blend, *args, out, observed):
+    if not run_kernel("query kernel", nk.permuto_blend, *args, out, observed):
         return None
     return out, observed
 

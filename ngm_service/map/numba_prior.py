@@ -201,11 +201,24 @@ def _unit(x, y, z, T_W_F, f, inv_2r, u):
     u[2] = (R[0, 2] * d0 + R[1, 2] * d1 + R[2, 2] * d2) * inv_2r + _F32(0.5)
 
 
+@njit(inline="always")
+def _in_marked_cell(mask, b, i, j, k, sub, nc):
+    """Whether lattice point (i, j, k) of block b is a corner of a marked cell."""
+    for ci in range(max(0, (i - 1) // sub), min(nc - 1, i // sub) + 1):
+        for cj in range(max(0, (j - 1) // sub), min(nc - 1, j // sub) + 1):
+            for ck in range(max(0, (k - 1) // sub), min(nc - 1, k // sub) + 1):
+                if mask[b, ci, cj, ck]:
+                    return True
+    return False
+
+
 @njit(parallel=True, nogil=True, boundscheck=False, cache=True)
 def prior_volumes(blocks, cells, voxel, local, centers, T_W_F, radius, search, inv_2r, xi,
-                  skip, tau, ptsdf, pweight, pn, out):  # fmt: skip
+                  skip, tau, ptsdf, pweight, pn, mask, sub, out):  # fmt: skip
     """Blended prior SDF (metres, NaN where no field has seen the point) on the lattice of
-    mesh blocks, as ``queries.blend.blend(prior_only=True)`` at ``(b cells + i) voxel``.
+    mesh blocks, as ``queries.blend.blend(prior_only=True)`` at ``(b cells + i) voxel``;
+    only at the corners of the cells that ``mask`` marks (NaN elsewhere: marching cubes
+    makes no triangle in a cube with an unobserved corner).
 
     Args:
         blocks: int64 ``[B, 3]`` block indices; cells: voxels per block edge; voxel: metres.
@@ -215,10 +228,13 @@ def prior_volumes(blocks, cells, voxel, local, centers, T_W_F, radius, search, i
         radius, search, inv_2r, xi, skip, tau: field radius, neighbour search radius,
             1 / (2 r), distance factor, skip weight, truncation.
         ptsdf, pweight, pn: the prior grids (flat) and points per axis.
+        mask, sub: uint8 ``[B, nc, nc, nc]`` marked cells of ``sub`` voxels per edge
+            (``nc = cells / sub``; ``map.numba_surface.mark_surface_cells``).
         out: float32 ``[B, cells + 1, cells + 1, cells + 1]`` written.
     """
     K = 2 if local.shape[1] >= 2 else 1
     m = cells + 1
+    nc = mask.shape[1]
     one = np.zeros(1, np.uint8)
     for item in prange(blocks.shape[0] * m):
         b, i = item // m, item % m
@@ -232,6 +248,9 @@ def prior_volumes(blocks, cells, voxel, local, centers, T_W_F, radius, search, i
         for j in range(m):
             y = np.float32(np.float64(blocks[b, 1] * cells + j) * voxel)
             for k in range(m):
+                out[b, i, j, k] = np.nan
+                if not _in_marked_cell(mask, b, i, j, k, sub, nc):
+                    continue
                 z = np.float32(np.float64(blocks[b, 2] * cells + k) * voxel)
                 best_d[:] = search * search
                 best_f[:] = -1
@@ -252,7 +271,6 @@ def prior_volumes(blocks, cells, voxel, local, centers, T_W_F, radius, search, i
                         q -= 1
                     best_d[q] = d2
                     best_f[q] = f
-                out[b, i, j, k] = np.nan
                 if best_f[0] < 0 or not np.float32(np.sqrt(best_d[0])) < radius:
                     continue
                 d0 = np.float32(np.sqrt(best_d[0]))

@@ -141,8 +141,10 @@ def extract_mesh_steps(
         bank, mesh_field_ids(bank, cfg.mesh_min_iterations), kernels=cfg.cpu_kernels
     )
     centers = {int(i): c for i, c in zip(sub_index.field_ids, sub_index.centers_W, strict=True)}
+    masks, sub = None, grid.cells  # cells of the blocks near the prior's surface
     if prior_first:
-        blocks = prior_surface_blocks(bank, grid, torch.from_numpy(sub_index.field_ids), box)
+        ids = torch.from_numpy(sub_index.field_ids)
+        blocks, masks, sub = prior_surface_blocks(bank, grid, ids, box)
     else:
         blocks = mb.candidate_blocks(grid, sub_index.centers_W, bank.radius_m, box)
     dirty, cache.dirty = cache.dirty, set()
@@ -152,9 +154,14 @@ def extract_mesh_steps(
     keys = [tuple(int(v) for v in b) for b in blocks]
     kept = {k: cache.blocks[k] for k, t in zip(keys, todo, strict=True) if not t}
     compute = blocks[todo]
+    cmasks = None if masks is None else masks[todo]
     for start in range(0, len(compute), cfg.mesh_blocks_per_step):
-        batch = compute[start : start + cfg.mesh_blocks_per_step]
-        kept.update(_compute_blocks(bank, sub_index, cfg, grid, batch, stats, seen_fn, prior_first))
+        part = slice(start, start + cfg.mesh_blocks_per_step)
+        batch = compute[part]
+        cells = None if cmasks is None else (cmasks[part], sub)
+        kept.update(
+            _compute_blocks(bank, sub_index, cfg, grid, batch, stats, seen_fn, prior_first, cells)
+        )
         if start + cfg.mesh_blocks_per_step < len(compute):
             yield
     cache.blocks, cache.centers_W, cache.last_stats = kept, centers, stats
@@ -204,6 +211,8 @@ def _blocks_to_compute(
         for i, c in centers.items()
         if i in cache.centers_W and not np.array_equal(c, cache.centers_W[i])
     }
+    if todo.all():  # a first extraction (or after a clear): nothing to reuse
+        return todo
     pts = [cache.centers_W[i] for i in changed if i in cache.centers_W]
     pts += [centers[i] for i in changed if i in centers]
     if pts and len(blocks):
@@ -245,14 +254,19 @@ def _compute_blocks(
     stats: MeshStats,
     seen_fn: SeenFn | None = None,
     prior_first: bool = False,
+    cells: tuple[np.ndarray, int] | None = None,
 ) -> dict[tuple[int, int, int], Block]:
     """Coarse pass, fine evaluation and marching cubes of the given blocks (on the prior alone
-    with ``prior_first``, then refined onto prior + network in ``finish_blocks``)."""
+    with ``prior_first``, then refined onto prior + network in ``finish_blocks``; ``cells``:
+    the blocks' cell masks near the prior's surface and voxels per cell edge)."""
     n = grid.cells + 1
     out: dict[tuple[int, int, int], Block] = {}
     if len(blocks) == 0:
         return out
-    volumes = prior_block_volumes(bank, index, cfg, grid, blocks) if prior_first else None
+    volumes = None
+    if prior_first:
+        masks, sub = cells if cells is not None else (None, None)
+        volumes = prior_block_volumes(bank, index, cfg, grid, blocks, masks, sub)
     if volumes is not None:  # the prior on the whole lattice is cheaper than a coarse pass
         stats.fine_points += volumes.size
         for b, volume in zip(blocks, volumes, strict=True):

@@ -20,11 +20,27 @@ NEAR_S = 0.35
 diagonal (0.87 spacing) from a grid point, under 0.35 tau at the defaults."""
 
 
+CELL_VOXELS = 4
+"""Voxels per edge of the cells whose lattice points the prior is evaluated at (the block
+edge is a multiple of it, else the whole block is one cell)."""
+MAX_CELLS = 1 << 26
+"""Largest dense cell grid over the map (bytes); coarser cells beyond."""
+
+
+def surface_reach_m(bank: Any) -> float:
+    """How far (per axis) from a near-surface prior grid point the surface is looked for: one
+    grid spacing (a surface point is within half of one of a field's grid points), or half
+    the truncation where the fields that overlap there disagree (pose noise) by more."""
+    return max(float(bank.prior.spacing_m), 0.5 * float(bank.truncation_m))
+
+
 def prior_surface_blocks(
     bank: Any, grid: mb.Grid, field_ids: torch.Tensor, bounds: np.ndarray | None
-) -> np.ndarray:
-    """int64 ``[m, 3]`` blocks (sorted, unique) within one prior spacing of an observed grid
-    point with ``|s| < NEAR_S`` of fields ``field_ids``.
+) -> tuple[np.ndarray, np.ndarray | None, int]:
+    """The blocks (sorted, unique int64 ``[m, 3]``) within reach (``surface_reach_m``) of an
+    observed grid point with ``|s| < NEAR_S`` of fields ``field_ids``, and which of their
+    cells are: uint8 ``[m, nc, nc, nc]`` with the voxels per cell edge (numba kernel), or None
+    and ``grid.cells`` (torch path: whole blocks).
 
     Args:
         bank: A field bank with ``prior``.
@@ -32,10 +48,62 @@ def prior_surface_blocks(
         field_ids: Fields to mesh.
         bounds: Optional [2, 3] (min, max) world box the blocks must meet.
     """
-    prior = bank.prior
-    ids = field_ids.to(prior.device).long()
+    ids = field_ids.to(bank.prior.device).long()
     if ids.numel() == 0:
-        return np.empty((0, 3), np.int64)
+        return np.empty((0, 3), np.int64), None, grid.cells
+    marked = _marked_cells(bank, grid, ids)
+    if marked is None:
+        blocks, masks, sub = _near_blocks(bank, grid, ids), None, grid.cells
+    else:
+        blocks, masks, sub = marked
+    if bounds is not None and len(blocks):
+        box_lo, box_hi = blocks * grid.block_m, (blocks + 1) * grid.block_m
+        keep = np.all(box_hi >= bounds[0], 1) & np.all(box_lo <= bounds[1], 1)
+        blocks = blocks[keep]
+        masks = None if masks is None else masks[keep]
+    return blocks.astype(np.int64), masks, sub
+
+
+def _marked_cells(bank: Any, grid: mb.Grid, ids: torch.Tensor):
+    """(blocks, cell masks, voxels per cell) by ``numba_surface.mark_surface_cells``; None
+    where the kernels do not serve (not on CPU, numba missing or failed)."""
+    from ngm_service.map import cpu_kernels
+
+    if bank.device.type != "cpu" or cpu_kernels.ready() is None:
+        return None
+    from ngm_service.map import numba_surface
+
+    prior, reach = bank.prior, surface_reach_m(bank)
+    sub = CELL_VOXELS if grid.cells % CELL_VOXELS == 0 else grid.cells
+    centers = bank.centers_W()[ids].double().cpu().numpy()
+    span = float(bank.radius_m) * np.sqrt(3.0) + reach  # a rotated cube's corner
+    lo_b = np.floor((centers.min(0) - span) / grid.block_m).astype(np.int64)
+    hi_b = np.floor((centers.max(0) + span) / grid.block_m).astype(np.int64)
+    while int(np.prod(hi_b - lo_b + 1)) * (grid.cells // sub) ** 3 > MAX_CELLS and sub < grid.cells:
+        sub = next(s for s in range(sub + 1, grid.cells + 1) if grid.cells % s == 0)
+    nc = grid.cells // sub
+    extent = (hi_b - lo_b + 1) * nc
+    out = np.zeros(int(np.prod(extent)), np.uint8)
+    ok = cpu_kernels.run_kernel(
+        "surface cells", numba_surface.mark_surface_cells,
+        prior.tsdf.numpy().reshape(-1), prior.weight.numpy().reshape(-1),
+        np.ascontiguousarray(ids.cpu().numpy(), np.int64),
+        np.ascontiguousarray(bank.T_W_F.double().cpu().numpy()), int(prior.n),
+        float(prior.spacing_m), float(prior.radius_m), int(NEAR_S * TSDF_SCALE), reach,
+        float(sub * grid.voxel_m), lo_b * nc, extent.astype(np.int64), out,
+    )  # fmt: skip
+    if not ok:
+        return None
+    nb = hi_b - lo_b + 1
+    cells = out.reshape(nb[0], nc, nb[1], nc, nb[2], nc).transpose(0, 2, 4, 1, 3, 5)
+    hit = cells.reshape(*nb, -1).any(-1)
+    blocks = np.argwhere(hit) + lo_b  # x-major: sorted
+    return blocks.astype(np.int64), np.ascontiguousarray(cells[hit]), sub
+
+
+def _near_blocks(bank: Any, grid: mb.Grid, ids: torch.Tensor) -> np.ndarray:
+    """Torch/numpy path of :func:`prior_surface_blocks`: whole blocks."""
+    prior = bank.prior
     limit = int(NEAR_S * TSDF_SCALE)
     near = (prior.weight[ids] > 0) & (prior.tsdf[ids].abs() < limit)  # [F, n^3]
     row, flat = torch.nonzero(near, as_tuple=True)
@@ -46,7 +114,7 @@ def prior_surface_blocks(
     p_F = ijk * prior.spacing_m - prior.radius_m
     T = bank.T_W_F[ids].double()[row]  # [P, 4, 4]
     p_W = (torch.einsum("pij,pj->pi", T[:, :3, :3], p_F) + T[:, :3, 3]).cpu().numpy()
-    d = prior.spacing_m
+    d = surface_reach_m(bank)
     corners = np.array([[a, b, c] for a in (-d, d) for b in (-d, d) for c in (-d, d)])
     keys = np.floor((p_W[:, None, :] + corners[None]) / grid.block_m).astype(np.int64)
     keys = keys.reshape(-1, 3)
@@ -54,19 +122,25 @@ def prior_surface_blocks(
     extent = keys.max(0) - lo + 1
     occupied = np.zeros(int(np.prod(extent)), bool)
     occupied[mb.encode(keys, lo, extent)] = True
-    blocks = np.stack(np.unravel_index(np.flatnonzero(occupied), tuple(extent)), 1) + lo
-    if bounds is not None:
-        box_lo, box_hi = blocks * grid.block_m, (blocks + 1) * grid.block_m
-        blocks = blocks[np.all(box_hi >= bounds[0], 1) & np.all(box_lo <= bounds[1], 1)]
-    return blocks.astype(np.int64)
+    return np.stack(np.unravel_index(np.flatnonzero(occupied), tuple(extent)), 1) + lo
 
 
-def prior_block_volumes(bank: Any, index: Any, cfg: Any, grid: mb.Grid, blocks: np.ndarray):
+def prior_block_volumes(
+    bank: Any,
+    index: Any,
+    cfg: Any,
+    grid: mb.Grid,
+    blocks: np.ndarray,
+    masks: np.ndarray | None = None,
+    sub: int | None = None,
+):
     """float32 ``[B, cells + 1, cells + 1, cells + 1]`` blended prior SDF (metres, NaN where
     unobserved) on the fine lattice of ``blocks``, by the numba kernel; None where it does not
     apply (not on CPU, numba missing or ``cfg.cpu_kernels`` off: the caller evaluates points).
 
-    Equals ``blend(prior_only=True)`` at the lattice points up to float rounding.
+    Equals ``blend(prior_only=True)`` at the lattice points up to float rounding; with
+    ``masks`` (uint8 ``[B, nc, nc, nc]`` cells of ``sub`` voxels, from
+    :func:`prior_surface_blocks`) only at the corners of marked cells, NaN elsewhere.
     """
     from ngm_service.map import cpu_kernels
     from ngm_service.queries.blend import search_radius_m
@@ -85,6 +159,8 @@ def prior_block_volumes(bank: Any, index: Any, cfg: Any, grid: mb.Grid, blocks: 
     for b in range(len(blocks)):
         hit = ids[near[b]]
         local[b, : len(hit)] = hit
+    if masks is None:
+        masks, sub = np.ones((len(blocks), 1, 1, 1), np.uint8), grid.cells
     prior = bank.prior
     m = grid.cells + 1
     out = np.empty((len(blocks), m, m, m), np.float32)
@@ -95,7 +171,7 @@ def prior_block_volumes(bank: Any, index: Any, cfg: Any, grid: mb.Grid, blocks: 
         np.ascontiguousarray(bank.T_W_F.cpu().numpy(), f32), f32(bank.radius_m), float(search),
         f32(0.5 / bank.radius_m), f32(cfg.distance_factor), f32(cfg.skip_weight),
         f32(bank.truncation_m), prior.tsdf.numpy().reshape(-1), prior.weight.numpy().reshape(-1),
-        int(prior.n), out,
+        int(prior.n), np.ascontiguousarray(masks, np.uint8), int(sub), out,
     )  # fmt: skip
     return out
 

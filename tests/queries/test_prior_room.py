@@ -126,6 +126,36 @@ def test_torch_and_kernel_paths_agree_with_the_prior(room: Mapper) -> None:
     torch.testing.assert_close(prior_got.s, prior_ref.s, atol=2e-5, rtol=1e-4)
 
 
+def test_mesh_cells_near_the_prior_surface_keep_every_triangle(room: Mapper) -> None:
+    """The prior is evaluated only at the corners of the cells marked near its surface: equal
+    values there, NaN elsewhere, a fraction of the lattice, and the same triangles as whole
+    blocks (the kernel's cells, the numpy path's whole blocks)."""
+    pytest.importorskip("numba")
+    from ngm_service.map import cpu_kernels
+    from ngm_service.queries import mesh_blocks as mb
+    from ngm_service.queries import mesh_prior
+    from ngm_service.queries.mesh_weld import march
+
+    assert cpu_kernels.prepare() is not None
+    bank, cfg = room.bank, room.query_cfg
+    grid = mb.make_grid(0.03, cfg.mesh_block_cells, 1, bank.truncation_m)
+    ids = bank.alive_ids().cpu()
+    blocks, masks, sub = mesh_prior.prior_surface_blocks(bank, grid, ids, None)
+    assert masks is not None and sub == mesh_prior.CELL_VOXELS and len(masks) == len(blocks)
+    assert masks.reshape(len(blocks), -1).any(1).all() and masks.mean() < 0.5
+    whole = mesh_prior._near_blocks(bank, grid, ids.long())
+    assert {tuple(b) for b in blocks} >= {tuple(b) for b in whole}  # reach >= one spacing
+    index = FieldIndex(bank, ids)
+    full = mesh_prior.prior_block_volumes(bank, index, cfg, grid, blocks)
+    part = mesh_prior.prior_block_volumes(bank, index, cfg, grid, blocks, masks, sub)
+    done = np.isfinite(part)
+    assert np.array_equal(part[done], full[done]) and done.mean() < 0.5
+    faces_full = sum(len(march(v, b, grid).faces) for v, b in zip(full, blocks, strict=True))
+    faces_part = sum(len(march(v, b, grid).faces) for v, b in zip(part, blocks, strict=True))
+    # measured: a quarter of the cells and lattice points, all 100,155 triangles
+    assert faces_full > 2000 and faces_part >= 0.995 * faces_full
+
+
 def _wall_error(mapper: Mapper) -> float:
     """90th percentile distance of the mesh from the walls, metres."""
     mesh = mapper.mesh(0.03)
