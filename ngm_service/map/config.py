@@ -82,7 +82,8 @@ class MapConfig(BaseModel):
     parent_rule: Literal["closest", "creator"] = "closest"
     """Anchor of a field: the closest observing keyframe (paper) or the creating one (code)."""
     initial_capacity: int = Field(32, ge=1)
-    """Preallocated field slots; grows by half when full."""
+    """Preallocated field slots; grows by a quarter (at least 8 slots) when full: a slot with
+    the prior is ~2.9 MB, and a map pays for the slots it holds, used or not."""
     min_depth_m: float = Field(0.05, ge=0)
     """Depth below this is treated as missing."""
     max_depth_m: float = Field(10.0, gt=0)

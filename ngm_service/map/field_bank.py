@@ -3,8 +3,9 @@
 Per field: a hash encoding (table ``[C, L, T]``; a batch of tables is gathered through its flat
 1-D view, channel c at a fixed offset) -> Linear -> ReLU -> Linear -> (r, g, b, s),
 s = SDF / tau. The MLP runs as batched matmuls with points innermost (``[B, D, N]``).
-Slots are preallocated and the capacity grows by half when it runs out. The bank also holds the
-per-field Adam moments (``moments``) so that growth, removal and checkpoints stay in one place.
+Slots are preallocated and the capacity grows by a quarter (at least 8) when it runs out. The
+bank also holds the per-field Adam moments (``moments``) so that growth, removal and
+checkpoints stay in one place.
 """
 
 from __future__ import annotations
@@ -147,7 +148,7 @@ class FieldBank:
         if free.numel() < n:
             cap = max(self.capacity, 1)
             while cap - self.capacity + free.numel() < n:
-                cap += max(1, cap // 2)  # x1.5: a slot with the prior is ~2.7 MB
+                cap += max(8, cap // 4)  # x1.25: a slot with the prior is ~2.9 MB
             self._grow(cap)
             free = torch.nonzero(~self.alive, as_tuple=True)[0]
         ids = free[:n]

@@ -47,7 +47,7 @@ def test_growth_beyond_capacity_keeps_fields() -> None:
     before = bank.forward(first, p_W)
     v0 = bank.version
     more = bank.add_fields(torch.ones(5, 3), [1] * 5)
-    assert bank.capacity == 9  # 2 -> 3 -> 4 -> 6 -> 9: grows by half
+    assert bank.capacity == 10  # 2 -> 10: grows by a quarter, at least 8 slots
     assert bank.version > v0
     assert set(more.tolist()).isdisjoint(first.tolist())
     torch.testing.assert_close(bank.forward(first, p_W), before, atol=0, rtol=0)
