@@ -131,6 +131,18 @@ class MappingEngine:
         self._graph_seq: int | None = None  # newest graph seq accepted or applied
         self._journal = _Journal.open(data_dir) if data_dir is not None and cfg.journal else None
 
+    @property
+    def mapper(self) -> MapperLike:
+        """The map this engine serves (for in-process tools and tests: hold
+        ``map_lock.query()`` while it trains, or read it once it is idle, as after a lockstep
+        run)."""
+        return self._worker.mapper
+
+    @property
+    def map_lock(self) -> MapLock:
+        """The lock around every change of the map and every query."""
+        return self._worker.map_lock
+
     # ---- lifecycle ------------------------------------------------------------------------
 
     def start(self) -> None:

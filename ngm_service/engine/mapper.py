@@ -415,6 +415,9 @@ class Mapper:
                 "iterations": self.iterations,
             },
             "rng": self._rng.bit_generator.state,
+            # which fields the current frame sees steers training: without it, the steps after
+            # a restart would differ from those without one
+            "observed": self._observed.cpu().clone(),
         }
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
@@ -429,6 +432,7 @@ class Mapper:
         self.last_graph_seq = counters["last_graph_seq"]
         self.iterations = int(counters["iterations"])
         self._rng.bit_generator.state = state["rng"]
+        self._observed = state.get("observed", torch.zeros(0, dtype=torch.long)).long()
         self.index = FieldIndex(self.bank, kernels=self.query_cfg.cpu_kernels)
 
 
