@@ -2,8 +2,10 @@
 
 ``run_soak`` opens ``clients`` query sessions that send 1,000-point SDF queries back to back and
 one ingest session that sends procedural keyframes at ``ingest_hz``, for ``seconds``. It reports
-SDF latency percentiles, BUSY counts, every other error by type, and training progress from
-``status``. Loopback only by intent (issue 4 item 4); it talks through ``ngm_client`` alone.
+SDF latency percentiles, BUSY counts, every other error by type, answers that contradict the
+scene (``wrong_answers``: a point far from the wall reported observed, or the sign of the SDF
+off at observed points 3-9 cm from the wall, against the known wall), and training progress
+from ``status``. Loopback only by intent (issue 4 item 4); it talks through ``ngm_client`` alone.
 
 Example:
     python -m ngm_service.transport.soak --seconds 60 --connect tcp/127.0.0.1:7447 --json
@@ -26,6 +28,8 @@ import numpy as np
 from ngm_client import NgmBusy, NgmClient, NgmError
 
 _WALL_Z_M = 2.0
+_FAR_POINTS = 8
+"""Query points 60 m away from everything (must be unobserved), after the wall's points."""
 
 
 @dataclass
@@ -34,6 +38,7 @@ class _Tally:
 
     latencies_ms: list[float] = field(default_factory=list)
     busy: int = 0
+    wrong: int = 0
     errors: Counter[str] = field(default_factory=Counter)
     ingest_acked: int = 0
     ingest_busy: int = 0
@@ -55,11 +60,25 @@ def _keyframe(i: int, width: int, height: int) -> tuple[np.ndarray, np.ndarray, 
     return rgb, depth, T, {**K, "width": width, "height": height}
 
 
+def answer_is_wrong(observed: np.ndarray, sdf_m: np.ndarray, pts: np.ndarray) -> bool:
+    """Whether an SDF answer at the soak's points contradicts the wall: a far point observed,
+    or fewer than 90 % of the observed points 3-9 cm from the wall on its side of it."""
+    far = slice(len(pts) - _FAR_POINTS, None)
+    if observed[far].any():
+        return True
+    truth = _WALL_Z_M - pts[:-_FAR_POINTS, 2]
+    near = observed[:-_FAR_POINTS] & (np.abs(truth) > 0.03) & (np.abs(truth) < 0.09)
+    if near.sum() < 50:  # too little of the wall mapped yet to judge
+        return False
+    agree = np.sign(sdf_m[:-_FAR_POINTS][near]) == np.sign(truth[near])
+    return bool(agree.mean() < 0.9)
+
+
 def _query_loop(ngm: NgmClient, pts: np.ndarray, stop_at: float, tally: _Tally) -> None:
     while time.monotonic() < stop_at:
         t0 = time.perf_counter()
         try:
-            ngm.sdf(pts)
+            res = ngm.sdf(pts)
         except NgmBusy:
             with tally.lock:
                 tally.busy += 1
@@ -69,8 +88,10 @@ def _query_loop(ngm: NgmClient, pts: np.ndarray, stop_at: float, tally: _Tally) 
                 tally.errors[type(exc).__name__] += 1
             continue
         ms = (time.perf_counter() - t0) * 1e3
+        wrong = answer_is_wrong(res.observed, res.sdf_m, pts)
         with tally.lock:
             tally.latencies_ms.append(ms)
+            tally.wrong += wrong
 
 
 def _ingest_loop(
@@ -138,7 +159,9 @@ def run_soak(
         pts = np.stack(
             [rng.uniform(-0.5, 1.5, points), rng.uniform(-0.5, 0.5, points),
              rng.uniform(1.8, 2.2, points)], axis=1,
-        ).astype(np.float32)  # fmt: skip
+        )  # fmt: skip
+        far = np.column_stack([np.full(_FAR_POINTS, 60.0), rng.uniform(-1, 1, (_FAR_POINTS, 2))])
+        pts = np.concatenate([pts, far]).astype(np.float32)
         st0 = ingest.status()
         tally, t0 = _Tally(), time.monotonic()
         stop_at = t0 + seconds
@@ -173,6 +196,8 @@ def run_soak(
         "sdf_p99_ms": round(float(np.percentile(lat, 99)), 2),
         "sdf_max_ms": round(float(lat.max()), 2),
         "busy": tally.busy,
+        "busy_fraction": round(tally.busy / max(1, tally.busy + len(tally.latencies_ms)), 4),
+        "wrong_answers": tally.wrong,
         "errors": dict(tally.errors),
         "ingest_hz": ingest_hz,
         "ingest_acked": tally.ingest_acked,
@@ -215,7 +240,8 @@ def main(argv: list[str] | None = None) -> int:
     else:
         for k, v in report.items():
             print(f"{k:>24}: {v}")
-    return 0 if not report["errors"] and not report["ingest_errors"] else 1
+    bad = report["errors"] or report["ingest_errors"] or report["wrong_answers"]
+    return 1 if bad else 0
 
 
 if __name__ == "__main__":

@@ -155,6 +155,9 @@ def _fill(results: Path) -> None:
     summary |= {"wall_s": 150.0, "budget_s": 1800.0, "skipped": [], "failed": []}
     summary["skipped"] = [{"scene": "office0", "reason": "data absent: ../shared/data/x"}]
     append_result("live_suite", summary, results)
+    for name, end, settled in (("all levers", 0.975, 0.99), ("no prior", 0.05, 0.3)):
+        rec = _live_record() | {"ablation": name, "end_f1_5cm": end, "settled_f1_5cm": settled}
+        append_result("ablation", rec | {"stream_s": 10.0, "fields": 66}, results)
 
 
 def _live_record() -> dict:
@@ -180,7 +183,10 @@ def test_empty_results_say_not_run_yet_and_do_not_crash(tmp_path: Path) -> None:
         assert f"_Not run yet: `{command}`._" in text
     assert "_Not run yet: `bash benchmarks/gpu_check.sh`._" in text
     assert "_Not run yet: `ngm-bench suite --json`._" in text
-    assert text.count("Not run yet") == 7
+    assert (
+        "_Not run yet: `ngm-bench ablation --scene SPEC [--poses gt|drift-closed] --json`._" in text
+    )
+    assert text.count("Not run yet") == 8
     assert "no GPU was lent" in text
     assert (tmp_path / "docs" / "benchmarks.md").read_text() == text
     assert not list((tmp_path / "docs" / "img").glob("*.png"))
@@ -233,7 +239,16 @@ def test_full_report_has_tables_provenance_and_plots(tmp_path: Path) -> None:
         in text
     )
     assert "| 10 → 150 | 1201 → 1240 |" in text
-    for png in ("f1_vs_time", "loop_f1", "graph_update", "query_latency", "scale"):
+    # ablation: one row per variant, F1 against seconds drawn
+    assert "| apartment2-seed0 | drift-closed | no prior | 0.05 | 0.3 | 10 | 10 |" in text
+    for png in (
+        "f1_vs_time",
+        "loop_f1",
+        "graph_update",
+        "query_latency",
+        "scale",
+        "ablation_f1_vs_s",
+    ):
         assert f"](img/{png}.png)" in text
         size = (out.parent / "img" / f"{png}.png").stat().st_size
         assert 5_000 < size < 200_000, (png, size)

@@ -1,13 +1,15 @@
 """Crash recovery of the real service process (issue 4 items 1 and 6).
 
-``ngm-service serve --data-dir D`` runs as a subprocess in lockstep mode with 0 training
-iterations (so the map is a pure function of what was ingested). Each cycle restarts it on the
+``ngm-service serve --data-dir D`` runs as a subprocess in lockstep mode with 2 training steps
+per keyframe (so the map stands still once they are done). Each cycle restarts it on the
 same data dir and checks that every keyframe id and graph ``seq`` acknowledged so far is
 present (a resend of each acknowledged id is a duplicate; ``status`` counts match), then ingests
 more. Even cycles SIGKILL it at a seeded random moment *during* ingest; odd cycles SIGKILL it
-while idle right after recording the SDF at fixed probe points (after an ``admin/save`` on some
-cycles), and the next start must answer exactly the same SDF. ``NGM_CRASH_CYCLES`` (default 3)
-cycles, ``NGM_CRASH_SEED`` the seed.
+while idle right after an ``admin/save`` and recording the SDF at fixed probe points, and the
+next start must answer exactly the same SDF (trained weights restored from the checkpoint).
+The counts are asserted: training ran, graph updates and mid-ingest kills happened, every exact
+SDF check ran; a front-end error other than the dying process (BUSY, invalid request) fails.
+``NGM_CRASH_CYCLES`` (default 3) cycles, ``NGM_CRASH_SEED`` the seed.
 """
 
 from __future__ import annotations
@@ -27,7 +29,7 @@ import numpy as np
 import pytest
 import yaml
 
-from ngm_client import NgmClient, NgmError
+from ngm_client import NgmClient, NgmError, NgmTimeout, NgmUnavailable
 
 CYCLES = int(os.environ.get("NGM_CRASH_CYCLES", "3"))
 SEED = int(os.environ.get("NGM_CRASH_SEED", "7"))
@@ -36,7 +38,7 @@ CONFIG = {
     "device": "cpu",
     "torch_threads": 1,
     "map": {"encoding": {"compile": "off"}},
-    "training": {"iterations_per_frame": 0, "fields_per_step": 2, "rays_per_field": 64},
+    "training": {"iterations_per_frame": 2, "fields_per_step": 2, "rays_per_field": 64},
     "engine": {"status_interval_s": 60.0},
 }
 
@@ -75,6 +77,7 @@ class Ingest:
 
     def __init__(self, ngm: NgmClient, frames: list[Any], acked: dict[str, set[int]]) -> None:
         self.ngm, self.frames, self.acked = ngm, frames, acked
+        self.errors: list[str] = []
 
     def run(self, ids: list[int]) -> None:
         for kid in ids:
@@ -91,7 +94,10 @@ class Ingest:
                     T[:3, 3] += 0.01
                     self.ngm.update_graph(seq, {kid: T})
                     self.acked["graph"].add(seq)
-            except NgmError:  # the process died under us: stop, as a front-end would
+            except (NgmUnavailable, NgmTimeout):  # the process died: stop, as a front-end would
+                return
+            except NgmError as exc:  # any other answer is a fault of the service
+                self.errors.append(f"{kid}: {type(exc).__name__}: {exc}")
                 return
 
 
@@ -114,6 +120,19 @@ def _verify(ngm: NgmClient, frames: list[Any], acked: dict[str, set[int]]) -> in
     return lost
 
 
+def _settled_iterations(ngm: NgmClient, quiet_s: float = 0.6, limit_s: float = 60.0) -> int:
+    """Training steps once lockstep training has stopped (no new step for ``quiet_s``)."""
+    last, since, deadline = -1, time.monotonic(), time.monotonic() + limit_s
+    while time.monotonic() < deadline:
+        now = ngm.status().iterations
+        if now != last:
+            last, since = now, time.monotonic()
+        elif time.monotonic() - since >= quiet_s:
+            return now
+        time.sleep(0.1)
+    raise AssertionError("lockstep training did not settle")
+
+
 @pytest.mark.timeout(120 + 60 * CYCLES)
 def test_sigkill_cycles_lose_nothing(tmp_path: Path, frames: list) -> None:
     rng = random.Random(SEED)
@@ -129,6 +148,7 @@ def test_sigkill_cycles_lose_nothing(tmp_path: Path, frames: list) -> None:
     }
     expected_sdf: np.ndarray | None = None
     next_id, lost, sdf_checks, mid_ingest, t0 = 0, 0, 0, 0, time.monotonic()
+    iterations, ingests = 0, []
     for cycle in range(CYCLES + 1):
         server = Server(config, data_dir, log)
         try:
@@ -143,11 +163,14 @@ def test_sigkill_cycles_lose_nothing(tmp_path: Path, frames: list) -> None:
                 ngm.close()
                 break
             ingest = Ingest(ngm, frames, acked)
+            ingests.append(ingest)
             ingest.run(list(range(next_id, next_id + 3)))
             next_id += 3
             if cycle % 2 == 1:  # idle kill: the map must come back exactly
-                if rng.random() < 0.5:
-                    ngm.save()
+                trained = _settled_iterations(ngm)
+                assert trained > 0, "lockstep training did not run"
+                iterations = max(iterations, trained)
+                ngm.save()
                 expected_sdf = np.array(ngm.sdf(probes).sdf_m)
             else:  # kill at a random moment during ingest
                 n = 40
@@ -175,3 +198,6 @@ def test_sigkill_cycles_lose_nothing(tmp_path: Path, frames: list) -> None:
         f"SDF checks after idle kills"
     )
     assert lost == 0
+    assert [e for i in ingests for e in i.errors] == []
+    assert iterations > 0 and len(acked["graph"]) >= CYCLES  # one every 3rd keyframe
+    assert sdf_checks == CYCLES // 2 and mid_ingest >= 1
