@@ -28,6 +28,7 @@ from ngm_service.bench.bench_plots import (  # noqa: E402
     plot_loop_timeline,
     plot_scale,
 )
+from ngm_service.bench.report_ablation import section_ablation  # noqa: E402
 from ngm_service.bench.report_live import section_live  # noqa: E402
 from ngm_service.bench.report_tables import (  # noqa: E402
     Record,
@@ -389,6 +390,7 @@ def build_report(results_dir: Path, out_md: Path, img_dir: Path | None = None) -
         "Do not edit by hand; re-run the benchmarks and this script.",
         "",
         *section_live(res, _NOT_RUN),
+        *section_ablation(res, img, _IMG, _NOT_RUN),
         *section_quality(res, img),
         *section_loop(res, img),
         *section_speed(res, img),

@@ -8,6 +8,7 @@ import json
 import sys
 from pathlib import Path
 
+from ngm_service.bench.ablation import add_ablation_parser
 from ngm_service.bench.live import add_live_parser
 from ngm_service.bench.loop import add_loop_parser
 from ngm_service.bench.scale import add_scale_parser
@@ -96,6 +97,7 @@ def build_parser() -> argparse.ArgumentParser:
     add_loop_parser(sub)
     add_live_parser(sub)
     add_suite_parser(sub)
+    add_ablation_parser(sub)
     for name in NOT_IMPLEMENTED:
         s = sub.add_parser(name, help="not implemented yet")
         s.add_argument("rest", nargs=argparse.REMAINDER)
@@ -108,8 +110,8 @@ def main(argv: list[str] | None = None) -> int:
     if args.command in NOT_IMPLEMENTED:
         print(f"ngm-bench {args.command}: not implemented yet", file=sys.stderr)
         return EXIT_NOT_IMPLEMENTED
-    if args.command in ("speed", "scale", "loop", "live", "suite"):
-        return args.run(args)
+    if args.command in ("speed", "scale", "loop", "live", "suite", "ablation"):
+        return args.run(args) or 0
     if args.command == "query":
         return _query(args)
     from ngm_service.bench.quality import run_quality

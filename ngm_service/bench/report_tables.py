@@ -31,11 +31,10 @@ def fmt(value: Any, digits: int = 3) -> str:
     if isinstance(value, float):
         if math.isnan(value):
             return "–"
-        return (
-            f"{value:.{digits}g}"
-            if abs(value) >= 1e4
-            else f"{value:.{digits}f}".rstrip("0").rstrip(".")
-        )
+        if abs(value) >= 1e4:
+            return f"{value:.{digits}g}"
+        text = f"{value:.{digits}f}"
+        return text.rstrip("0").rstrip(".") if "." in text else text  # 10 stays 10
     return str(value).replace("|", "\\|")
 
 
