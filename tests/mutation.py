@@ -4,8 +4,10 @@ Each break of ``BREAKS`` is applied to a temporary copy of the repository (the f
 tracks, plus uncommitted changes), then the tests that should catch it run against the copy
 (``PYTHONPATH`` puts the copy's packages first, subprocesses included). One line per break:
 ``caught`` (a test failed) or ``NOT CAUGHT``; the exit code is 1 when any break was not
-caught. A break whose text is missing from the code is ``STALE`` (the code moved: update the
-break), also exit code 1. Takes a few minutes (each break runs its tests once).
+caught. A control run first checks that the same tests pass on the unbroken copy (exit code 2
+if not), so that ``caught`` means the break and not the copy. A break whose text is missing
+from the code is ``STALE`` (the code moved: update the break), also exit code 1. Takes about
+ten minutes on 2 cores (each break runs its tests once).
 """
 
 from __future__ import annotations
@@ -156,18 +158,19 @@ def _apply(copy: Path, brk: Break) -> bool:
     return True
 
 
-def run_break(brk: Break, workdir: Path) -> tuple[str, float]:
-    """Apply ``brk`` to a fresh copy and run its tests: (verdict, seconds)."""
+def run_break(brk: Break | None, tests: tuple[str, ...], workdir: Path) -> tuple[str, float]:
+    """Apply ``brk`` (None: the control, nothing broken) to a fresh copy and run ``tests``:
+    (verdict, seconds)."""
     copy = workdir / "repo"
     shutil.rmtree(copy, ignore_errors=True)
     _copy_repo(copy)
-    if not _apply(copy, brk):
+    if brk is not None and not _apply(copy, brk):
         return "STALE", 0.0
     env = dict(os.environ)
     paths = [str(copy), str(copy / "schemas"), str(copy / "clients")]
     env["PYTHONPATH"] = os.pathsep.join([*paths, env.get("PYTHONPATH", "")]).rstrip(os.pathsep)
     env["NUMBA_CACHE_DIR"] = str(workdir / "numba-cache")  # not the real tree's cache
-    cmd = [sys.executable, "-m", "pytest", "-x", "-q", "-p", "no:cacheprovider", *brk.tests]
+    cmd = [sys.executable, "-m", "pytest", "-x", "-q", "-p", "no:cacheprovider", *tests]
     t0 = time.monotonic()
     done = subprocess.run(cmd, cwd=copy, env=env, capture_output=True, text=True)
     seconds = time.monotonic() - t0
@@ -187,8 +190,16 @@ def main(argv: list[str] | None = None) -> int:
     breaks = [b for b in BREAKS if args.k is None or args.k.lower() in b.name.lower()]
     bad = 0
     with tempfile.TemporaryDirectory(prefix="ngm-mutation-") as tmp:
+        # the control: the same tests on the unbroken copy pass, so "caught" means the break
+        union = tuple(dict.fromkeys(t for b in breaks for t in b.tests))
+        verdict, seconds = run_break(None, union, Path(tmp))
+        print(f"control: the {len(union)} test files pass unbroken: {verdict == 'NOT CAUGHT'} "
+              f"({seconds:.0f} s)", flush=True)  # fmt: skip
+        if verdict != "NOT CAUGHT":
+            print("the unbroken copy fails its tests: fix that first", flush=True)
+            return 2
         for brk in breaks:
-            verdict, seconds = run_break(brk, Path(tmp))
+            verdict, seconds = run_break(brk, brk.tests, Path(tmp))
             bad += verdict != "caught"
             print(f"{verdict:>10}  {brk.name}  ({', '.join(brk.tests)}; {seconds:.0f} s)",
                   flush=True)  # fmt: skip
