@@ -19,7 +19,10 @@ def test_quick_demo_writes_meshes_view_and_report(tmp_path) -> None:
     report = json.loads((out / "report.json").read_text())
     for key in ("f1_before_closure", "f1_after_closure", "f1_gt_poses", "total_s"):
         assert key in report
-    assert report["ratio_after_vs_gt"] == report["after_over_gt"] >= 0.0
+    assert report["ratio_after_vs_gt"] == report["after_over_gt"]
+    # measured: before the closure 0.26, after 0.46, GT-pose reference 0.45
+    assert report["f1_after_closure"] > report["f1_before_closure"] + 0.1
+    assert report["ratio_after_vs_gt"] >= 0.9 and report["f1_gt_poses"] > 0.3
     assert report["files"] == list(OUTPUT_FILES)
     assert report["slam_run"]["stats"]["graph_updates"] >= 1
     assert report["gt_pose_run"]["stats"]["graph_updates"] == 0

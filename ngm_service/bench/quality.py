@@ -101,10 +101,18 @@ class _Run:
         from ngm_service.core.types import GraphUpdate
 
         res = self.mapper.apply_graph_update(GraphUpdate(seq, poses, tuple(removed)))
+        # as the engine's worker does before training goes on and before the next mesh: fuse
+        # the priors the update left stale again (a bench that skips it measures a map no
+        # user gets)
+        t0, refused = time.perf_counter(), 0
+        while n := self.mapper.maintain_prior(8):
+            refused += n
         self.graph = {
             "graph_update_ms": res.apply_s * 1e3,
             "fields_moved": len(res.fields_moved),
             "graph_keyframes": len(poses),
+            "prior_refused_fields": refused,
+            "prior_refuse_s": time.perf_counter() - t0,
         }
         self.log(
             f"graph update seq={seq}: {len(res.fields_moved)} fields moved in "

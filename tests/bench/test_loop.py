@@ -72,10 +72,10 @@ def test_update_moves_our_fields_and_is_timed(loop_run):
     assert record["ours"]["steps_after"] == 3 and ours["after_steps_s"] > 0
     ratio = record["tsdf"]["reintegrate_s"] / (record["update_apply_ms"] / 1e3)
     assert math.isclose(record["time_to_consistent_ratio"], ratio, rel_tol=1e-9)
-    if ours["f1_gt"] > 0:
-        assert math.isclose(
-            ours["ratio_after_update_vs_gt"], ours["f1_after_update"] / ours["f1_gt"]
-        )
+    # 32x24 images, 0.2 m mesh voxel: measured GT 0.13, drifted 0.065, after the update 0.134
+    assert ours["f1_gt"] > 0.08 and ours["f1_after_update"] > 1.5 * ours["f1_drifted"]
+    assert ours["ratio_after_update_vs_gt"] >= 0.9
+    assert math.isclose(ours["ratio_after_update_vs_gt"], ours["f1_after_update"] / ours["f1_gt"])
 
 
 def test_single_field_is_one_unmoved_trained_field(loop_run):

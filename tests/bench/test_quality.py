@@ -71,7 +71,8 @@ def test_quality_prints_one_json_record_and_appends_it(tmp_path, capsys, poses):
         assert key in record, key
     assert record["poses"] == poses and record["keyframes"] >= 2
     assert record["iterations"] == 2 * record["keyframes"]
-    assert 0.0 <= record["f1_5cm"] <= 1.0
+    # 8 frames of 40x30 with the prior (2 steps per keyframe): measured 0.48 at both poses
+    assert 0.3 < record["f1_5cm"] <= 1.0
     files = list(results.glob("*-quality.json"))
     assert len(files) == 1
     stored = json.loads(files[0].read_text())
