@@ -119,6 +119,20 @@ BREAKS: tuple[Break, ...] = (
         ("tests/hardening/test_hostile_valid.py",),
     ),
     Break(
+        "intake: a keyframe of another image size acked, then dropped",
+        "ngm_service/engine/engine.py",
+        "                self._image_size.check(cmd.keyframe.depth_m)  # before the log and the ack",
+        "                pass",
+        ("tests/client/test_ack_means_stored.py",),
+    ),
+    Break(
+        "intake: a render size of 0 taken as the camera's size",
+        "clients/ngm_client/results.py",
+        'w = int(vals["width"] if width is None else width)',
+        'w = int(width or vals["width"])',
+        ("tests/client/test_ack_means_stored.py",),
+    ),
+    Break(
         "prior fused with the sign of the SDF flipped",
         "ngm_service/map/numba_prior.py",
         "                    sdf = d - zc\n",

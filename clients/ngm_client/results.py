@@ -8,7 +8,8 @@ from typing import Any
 
 import numpy as np
 
-from ngm_schemas import IntrinsicsMsg, MeshReply, RenderReply, SdfReply
+from ngm_client.errors import NgmInvalidRequest
+from ngm_schemas import IntrinsicsMsg, MeshReply, RenderReply, SdfReply, schema_error_from
 
 
 @dataclass(frozen=True)
@@ -129,6 +130,10 @@ def as_intrinsics(obj: Any, width: int | None = None, height: int | None = None)
     """Intrinsics from an ``IntrinsicsMsg``, a dict or an object with fx, fy, cx, cy, width,
     height; rescaled (pixel centres at integers) when ``width``/``height`` differ.
 
+    Raises:
+        NgmInvalidRequest: A size below 1, a missing value, or intrinsics the wire schema
+            refuses (the field named), before anything is sent.
+
     Example:
         >>> as_intrinsics({"fx": 500, "fy": 500, "cx": 319.5, "cy": 239.5,
         ...                "width": 640, "height": 480}, 320, 240).cx
@@ -137,17 +142,29 @@ def as_intrinsics(obj: Any, width: int | None = None, height: int | None = None)
     if isinstance(obj, IntrinsicsMsg):
         vals = obj.model_dump()
     elif isinstance(obj, dict):
+        missing = [k for k in _FIELDS if k not in obj]
+        if missing:
+            raise NgmInvalidRequest(f"invalid request: intrinsics: missing {', '.join(missing)}")
         vals = {k: obj[k] for k in _FIELDS}
     else:
         vals = {k: getattr(obj, k) for k in _FIELDS}
-    w = int(width or vals["width"])
-    h = int(height or vals["height"])
-    sx, sy = w / vals["width"], h / vals["height"]
-    return IntrinsicsMsg(
-        fx=float(vals["fx"]) * sx,
-        fy=float(vals["fy"]) * sy,
-        cx=(float(vals["cx"]) + 0.5) * sx - 0.5,
-        cy=(float(vals["cy"]) + 0.5) * sy - 0.5,
-        width=w,
-        height=h,
-    )
+    w = int(vals["width"] if width is None else width)
+    h = int(vals["height"] if height is None else height)
+    for name, value in (("width", w), ("height", h)):
+        if value < 1:  # 0 must not mean "the camera's own size"
+            raise NgmInvalidRequest(f"invalid request: {name}: must be >= 1, got {value}")
+    try:
+        given = IntrinsicsMsg(**{k: vals[k] for k in _FIELDS})
+        sx, sy = w / given.width, h / given.height
+        return IntrinsicsMsg(
+            fx=given.fx * sx,
+            fy=given.fy * sy,
+            cx=(given.cx + 0.5) * sx - 0.5,
+            cy=(given.cy + 0.5) * sy - 0.5,
+            width=w,
+            height=h,
+        )
+    except ValueError as exc:  # pydantic's ValidationError: the client promises NgmInvalidRequest
+        raise NgmInvalidRequest(
+            f"invalid request: intrinsics: {schema_error_from(exc).message}"
+        ) from None

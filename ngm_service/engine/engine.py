@@ -43,6 +43,7 @@ from ngm_service.engine.commands import (
     log_failed_ingest,
 )
 from ngm_service.engine.config import EngineConfig
+from ngm_service.engine.image_size import ImageSizeRule
 from ngm_service.engine.map_lock import MapLock
 from ngm_service.engine.query_thread import QueryThread
 from ngm_service.engine.worker import EventCallback, Worker
@@ -129,6 +130,7 @@ class MappingEngine:
         self._in_flight: dict[tuple[str, int], Future[Any]] = {}
         self._accepted: set[tuple[str, int]] = set()
         self._graph_seq: int | None = None  # newest graph seq accepted or applied
+        self._image_size = ImageSizeRule()
         self._journal = _Journal.open(data_dir) if data_dir is not None and cfg.journal else None
 
     @property
@@ -233,6 +235,8 @@ class MappingEngine:
                 return _resolved(Accepted(key[1], True))  # neither logged nor queued again
             if isinstance(cmd, ApplyGraphUpdate):
                 self._check_known(cmd.update)  # before the log: a refused seq stays free
+            if isinstance(cmd, IngestKeyframe) and (key is None or key not in self._in_flight):
+                self._image_size.check(cmd.keyframe.depth_m)  # before the log and the ack
             if key is not None and self._acks_on_accept():
                 return self._accept(cmd, key)
             if key is not None and key in self._in_flight:
@@ -242,6 +246,7 @@ class MappingEngine:
             if isinstance(cmd, ResetMap):
                 self._accepted.clear()
                 self._graph_seq = None
+                self._image_size.reset()
             if key is not None:
                 self._in_flight[key] = cmd.future
                 cmd.future.add_done_callback(lambda f, k=key: self._settle(k, f))
@@ -387,6 +392,13 @@ class MappingEngine:
         for warning in state.warnings:
             logger.warning("recovery: %s", warning)
         mapper = self._worker.mapper
+        try:
+            return self._replay(mapper, state)
+        finally:
+            self._image_size.seed(mapper)
+
+    def _replay(self, mapper: Any, state: Any) -> int:
+        """Load the checkpoint and apply the log tail (``recover``)."""
         if state.checkpoint_state is not None and state.meta is not None:
             if state.meta.config_hash != self._config_hash:
                 logger.warning("checkpoint %s was written with other settings", state.meta.sequence)
