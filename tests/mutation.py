@@ -121,8 +121,8 @@ BREAKS: tuple[Break, ...] = (
     Break(
         "intake: a keyframe of another image size acked, then dropped",
         "ngm_service/engine/engine.py",
-        "                self._image_size.check(cmd.keyframe.depth_m)  # before the log and the ack",
-        "                pass",
+        "self._image_size.check(cmd.keyframe.depth_m)  # before the log and the ack",
+        "pass",
         ("tests/client/test_ack_means_stored.py",),
     ),
     Break(
