@@ -342,7 +342,12 @@ class NgmClient:
             >>> res.sdf_m.shape, res.observed.dtype
             ((1,), dtype('bool'))
         """
-        pts = np.ascontiguousarray(np.asarray(points_W, dtype=np.float32).reshape(-1, 3))
+        arr = np.asarray(points_W, dtype=np.float32)
+        if arr.shape[-1:] != (3,) or arr.ndim > 2:
+            raise NgmInvalidRequest(
+                f"invalid request: points_W: expected [N, 3] points, got shape {list(arr.shape)}"
+            )
+        pts = np.ascontiguousarray(arr.reshape(-1, 3))
         req = _build(SdfRequest, points=pts, with_grad=with_grad, with_color=with_color)
         data = self._request(self.keys.sdf, req, timeout_s, zt.PRIORITY_QUERY)
         return SdfQueryResult.from_reply(zt.decode_reply(data, SdfReply, self.keys.sdf))

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from typing import Annotated
 
-from pydantic import Field
+from pydantic import Field, model_validator
 
 from ._base import FiniteFloat, WireModel
 
@@ -27,13 +27,26 @@ class IntrinsicsMsg(WireModel):
     """Focal length along y, pixels."""
 
     cx: FiniteFloat
-    """Principal point x, pixels."""
+    """Principal point x, pixels; within one image width of the image (``[-width, 2 width]``)."""
 
     cy: FiniteFloat
-    """Principal point y, pixels."""
+    """Principal point y, pixels; within one image height of the image (``[-height,
+    2 height]``)."""
 
     width: _Side
     """Image width, pixels."""
 
     height: _Side
     """Image height, pixels."""
+
+    @model_validator(mode="after")
+    def _principal_point_near_the_image(self) -> IntrinsicsMsg:
+        # Real cameras (crops included) have it inside or near the image; one far outside is a
+        # unit or field mix-up, and projecting with it overflowed the service's pixel maths.
+        for name, value, side in (("cx", self.cx, self.width), ("cy", self.cy, self.height)):
+            if not -side <= value <= 2 * side:
+                raise ValueError(
+                    f"{name}: principal point {value:g} lies more than one image size "
+                    f"({side} px) outside the image"
+                )
+        return self
