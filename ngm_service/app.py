@@ -171,6 +171,14 @@ def serve(args: argparse.Namespace, settings: NgmSettings) -> int:
         signal.signal(sig, lambda *_: stop.set())
     import zenoh
 
+    from ngm_service.storage.data_dir import DataDirError, check_data_dir
+
+    if settings.storage.data_dir is not None:
+        try:
+            check_data_dir(settings.storage.data_dir)
+        except DataDirError as exc:
+            print(f"ngm-service serve: {exc}", file=sys.stderr)
+            return 2
     try:
         service = start_service(settings)
     except (RuntimeError, ValueError, zenoh.ZError) as exc:
