@@ -88,7 +88,12 @@ def available_profiles() -> list[str]:
     return sorted(p.stem for p in PROFILE_DIR.glob("*.yaml"))
 
 
-def _read_yaml(path: Path) -> dict[str, Any]:
+def read_settings_yaml(path: Path) -> dict[str, Any]:
+    """The mapping a settings YAML file holds.
+
+    Raises:
+        SettingsError: The file cannot be read or parsed, or holds no mapping.
+    """
     try:
         data = yaml.safe_load(path.read_text()) or {}
     except (OSError, yaml.YAMLError) as exc:
@@ -98,11 +103,13 @@ def _read_yaml(path: Path) -> dict[str, Any]:
     return data
 
 
-def _deep_merge(base: dict[str, Any], top: dict[str, Any]) -> dict[str, Any]:
+def deep_merge(base: dict[str, Any], top: dict[str, Any]) -> dict[str, Any]:
+    """``base`` with ``top`` merged in, nested dicts key by key (``top`` wins); neither is
+    changed."""
     out = dict(base)
     for key, value in top.items():
         if isinstance(value, dict) and isinstance(out.get(key), dict):
-            out[key] = _deep_merge(out[key], value)
+            out[key] = deep_merge(out[key], value)
         else:
             out[key] = value
     return out
@@ -132,9 +139,9 @@ def load_settings(
     path = PROFILE_DIR / f"{name}.yaml"
     if not path.is_file():
         raise SettingsError(f"unknown profile {name!r}; available: {available_profiles()}")
-    data = _read_yaml(path)
+    data = read_settings_yaml(path)
     if config_file is not None:
-        data = _deep_merge(data, _read_yaml(Path(config_file)))
+        data = deep_merge(data, read_settings_yaml(Path(config_file)))
     data["profile"] = name
     _FileSource.data = data
     try:

@@ -24,6 +24,7 @@ import yaml
 
 from ngm_service.bench.baselines.results import strict_json
 from ngm_service.bench.live import live_namespace, run_live, summary_line
+from ngm_service.config import deep_merge, read_settings_yaml
 
 VARIANTS: dict[str, tuple[dict[str, Any], dict[str, Any]]] = {
     # name: (settings over the profile, live options)
@@ -75,26 +76,15 @@ def pick_variants(selection: str | None) -> list[str]:
     return names
 
 
-def merged(base: dict[str, Any], over: dict[str, Any]) -> dict[str, Any]:
-    """``base`` with ``over`` merged in, nested dicts key by key (``over`` wins)."""
-    out = dict(base)
-    for key, value in over.items():
-        if isinstance(value, dict) and isinstance(out.get(key), dict):
-            out[key] = merged(out[key], value)
-        else:
-            out[key] = value
-    return out
-
-
 def variant_config(name: str, base: Path | None, folder: Path) -> Path | None:
     """The settings file of variant ``name``: ``base`` (may be None) with the variant's
     settings merged in, written to ``folder``; ``base`` itself when the variant changes none."""
     settings = VARIANTS[name][0]
     if not settings:
         return base
-    values = {} if base is None else yaml.safe_load(base.read_text(encoding="utf-8")) or {}
+    values = {} if base is None else read_settings_yaml(base)
     path = folder / f"{name.replace(' ', '_')}.yaml"
-    path.write_text(yaml.safe_dump(merged(values, settings)), encoding="utf-8")
+    path.write_text(yaml.safe_dump(deep_merge(values, settings)), encoding="utf-8")
     return path
 
 

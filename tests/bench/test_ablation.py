@@ -14,7 +14,7 @@ from ngm_service.bench import ablation
 from ngm_service.bench.baselines.results import load_results
 from ngm_service.bench.cli import main
 from ngm_service.bench.report_ablation import section_ablation
-from ngm_service.config import load_settings
+from ngm_service.config import deep_merge, load_settings
 
 
 def test_keyframe_variant_streams_without_view_change_keyframes(tmp_path, monkeypatch) -> None:
@@ -62,7 +62,7 @@ def test_variants_and_merged_settings() -> None:
     with pytest.raises(ValueError, match="unknown"):
         ablation.pick_variants("no prior,faster")
     base = {"map": {"encoding": {"levels": 4}, "prior": {"voxel_size_m": 0.04}}, "x": 1}
-    got = ablation.merged(base, {"map": {"prior": {"enabled": False}}})
+    got = deep_merge(base, {"map": {"prior": {"enabled": False}}})
     assert got == {
         "map": {"encoding": {"levels": 4}, "prior": {"voxel_size_m": 0.04, "enabled": False}},
         "x": 1,
