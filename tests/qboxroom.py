@@ -17,9 +17,23 @@ def room_sdf(p_W: np.ndarray) -> np.ndarray:
     return np.minimum(p_W - ROOM_MIN, ROOM_MAX - p_W).min(axis=-1)
 
 
+def wall_color(p_W: np.ndarray) -> np.ndarray:
+    """The walls' colour function at points, float ``[N, 3]`` in 0..255 (rendered as uint8)."""
+    return 255 * (0.5 + 0.4 * np.sin(1.7 * p_W + np.array([0.0, 1.0, 2.0])))
+
+
+def points_on_walls(n: int, inset_m: float, seed: int) -> np.ndarray:
+    """``n`` random points ``inset_m`` inside the room from a random wall, float64 ``[n, 3]``."""
+    rng = np.random.default_rng(seed)
+    p = rng.uniform(ROOM_MIN, ROOM_MAX, (n, 3))
+    axis = rng.integers(0, 3, n)
+    side = rng.integers(0, 2, n)
+    p[np.arange(n), axis] = np.where(side == 1, ROOM_MAX[axis] - inset_m, ROOM_MIN[axis] + inset_m)
+    return p
+
+
 def _color(p_W: np.ndarray, face_ids: np.ndarray) -> np.ndarray:
-    c = 0.5 + 0.4 * np.sin(1.7 * p_W + np.array([0.0, 1.0, 2.0]))
-    return (255 * c).astype(np.uint8)
+    return wall_color(p_W).astype(np.uint8)
 
 
 def look_at(eye: np.ndarray, target: np.ndarray) -> np.ndarray:

@@ -18,7 +18,7 @@ import numpy as np
 import pytest
 import zenoh
 from conftest import tiny_settings
-from qboxroom import ROOM_MAX, ROOM_MIN, caster, render_keyframes, room_sdf
+from qboxroom import ROOM_MAX, ROOM_MIN, caster, render_keyframes, room_sdf, wall_color
 
 from ngm_client import NgmClient
 from ngm_service.app import start_service
@@ -118,8 +118,7 @@ def test_wire_values_gradient_and_colour_match_the_room(served) -> None:
     near = _probe_points()["near"]
     got = ngm.sdf(near, with_color=True)
     on = got.observed
-    want = (255 * (0.5 + 0.4 * np.sin(1.7 * near + np.array([0.0, 1.0, 2.0])))).astype(float)
-    err = np.abs(got.color[on].astype(float) - want[on])
+    err = np.abs(got.color[on].astype(float) - wall_color(near)[on])
     assert np.median(err) < 6 and np.quantile(err, 0.9) < 20  # of 255
 
 

@@ -11,7 +11,16 @@ import numpy as np
 import pytest
 import torch
 import trimesh
-from qboxroom import ROOM_MAX, ROOM_MIN, camera, poses, render_keyframes, room_sdf
+from qboxroom import (
+    ROOM_MAX,
+    ROOM_MIN,
+    camera,
+    points_on_walls,
+    poses,
+    render_keyframes,
+    room_sdf,
+    wall_color,
+)
 
 from ngm_service.config import load_settings
 from ngm_service.core.types import GraphUpdate, Keyframe
@@ -70,17 +79,11 @@ def test_map_quality_f1_of_the_trained_room(trained: Mapper) -> None:
 
 
 def test_map_quality_colour_on_the_walls(trained: Mapper) -> None:
-    rng = np.random.default_rng(3)
-    p = rng.uniform(ROOM_MIN, ROOM_MAX, (20000, 3))
-    axis = rng.integers(0, 3, len(p))
-    side = rng.integers(0, 2, len(p))
-    wall = np.where(side == 1, ROOM_MAX[axis], ROOM_MIN[axis])
-    p[np.arange(len(p)), axis] = wall + np.where(side == 1, -0.005, 0.005)
+    p = points_on_walls(20000, 0.005, seed=3)
     res = trained.sdf(p.astype(np.float32), with_color=True)
     ok = res.observed
     assert ok.mean() > 0.4
-    want = 255 * (0.5 + 0.4 * np.sin(1.7 * p + np.array([0.0, 1.0, 2.0])))
-    err = np.abs(res.color[ok].astype(float) - want[ok])
+    err = np.abs(res.color[ok].astype(float) - wall_color(p)[ok])
     assert np.median(err) < 5 and np.quantile(err, 0.9) < 15  # of 255
 
 

@@ -7,7 +7,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
-from qboxroom import ROOM_MAX, ROOM_MIN, render_keyframes, room_sdf
+from qboxroom import ROOM_MAX, ROOM_MIN, render_keyframes, room_sdf, wall_color
 
 from ngm_service.core.types import GraphUpdate
 from ngm_service.engine.mapper import Mapper
@@ -66,7 +66,7 @@ def test_colour_near_the_walls_is_the_rendered_colour(room: Mapper) -> None:
     p = rng.uniform(ROOM_MIN, ROOM_MAX, (20000, 3))
     p[:, 2] = ROOM_MIN[2] + 0.005  # on the floor
     res = room.sdf(p.astype(np.float32), with_color=True)
-    want = (255 * (0.5 + 0.4 * np.sin(1.7 * p + np.array([0.0, 1.0, 2.0])))).astype(float)
+    want = wall_color(p)
     ok = res.observed
     assert ok.mean() > 0.5  # the cameras see part of the floor
     err = np.abs(res.color[ok].astype(float) - want[ok])

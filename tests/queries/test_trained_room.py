@@ -5,7 +5,17 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
-from qboxroom import ROOM_MAX, ROOM_MIN, camera, caster, poses, render_keyframes, room_sdf
+from qboxroom import (
+    ROOM_MAX,
+    ROOM_MIN,
+    camera,
+    caster,
+    points_on_walls,
+    poses,
+    render_keyframes,
+    room_sdf,
+    wall_color,
+)
 
 from ngm_service.engine.mapper import Mapper
 from ngm_service.map.config import EncodingConfig, MapConfig
@@ -70,14 +80,9 @@ def test_render_matches_ray_cast_depth(room):
 def test_map_quality_colour_learned_by_the_network(room):
     """Without the prior, the colour is the network's alone: on the walls it is the rendered
     colour function (a channel swap in the loss target or the sampling fails this)."""
-    rng = np.random.default_rng(5)
-    p = rng.uniform(ROOM_MIN, ROOM_MAX, (20000, 3))
-    axis = rng.integers(0, 3, len(p))
-    side = rng.integers(0, 2, len(p))
-    p[np.arange(len(p)), axis] = np.where(side == 1, ROOM_MAX[axis] - 0.01, ROOM_MIN[axis] + 0.01)
+    p = points_on_walls(20000, 0.01, seed=5)
     res = room.sdf(p.astype(np.float32), with_color=True)
     ok = res.observed
     assert ok.mean() > 0.4
-    want = 255 * (0.5 + 0.4 * np.sin(1.7 * p + np.array([0.0, 1.0, 2.0])))
-    err = np.abs(res.color[ok].astype(float) - want[ok])
+    err = np.abs(res.color[ok].astype(float) - wall_color(p)[ok])
     assert np.median(err) < 25 and np.quantile(err, 0.9) < 70  # of 255; measured 12, 47
