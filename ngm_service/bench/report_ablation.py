@@ -11,7 +11,7 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from ngm_service.bench.baselines.plots import _num, _pyplot, _save
-from ngm_service.bench.report_tables import Record, fmt, provenance, table
+from ngm_service.bench.report_tables import Record, fmt, latest_per_config, provenance, table
 
 COMMAND = "ngm-bench ablation --scene SPEC [--poses gt|drift-closed] --json"
 _HEADER = (
@@ -26,14 +26,6 @@ _HEADER = (
     "iterations end / settled",
     "fields",
 )
-
-
-def _newest(recs: Sequence[Record]) -> list[Record]:
-    """The newest record of each (scene, poses, variant), in first-seen order."""
-    out: dict[tuple, Record] = {}
-    for r in recs:
-        out[(r.get("scene"), r.get("poses"), r.get("ablation"))] = r
-    return list(out.values())
 
 
 def _row(r: Record) -> list[object]:
@@ -85,7 +77,7 @@ def section_ablation(
 ) -> list[str]:
     """Markdown lines of the ablation section (``img_ref``: how the report links ``img``;
     ``not_run``: the "Not run yet" template)."""
-    recs = _newest(res.get("ablation", []))
+    recs = latest_per_config(res.get("ablation", []), extra=("ablation",))
     lines = ["## Ablation: the levers of the live map", ""]
     lines += [
         "Each variant is one `ngm-bench live` run with one kept lever turned off "

@@ -14,11 +14,12 @@ ID_FIELDS = ("method", "scene", "mode", "profile", "voxel_m", "poses", "n_points
 """Fields that identify a configuration: the report shows the newest record of each."""
 
 
-def latest_per_config(records: Sequence[Record]) -> list[Record]:
-    """Keep the newest record of each configuration (same identifying fields), oldest first."""
+def latest_per_config(records: Sequence[Record], extra: Sequence[str] = ()) -> list[Record]:
+    """Keep the newest record of each configuration (same identifying fields, and ``extra``
+    ones), oldest first."""
     by_key: dict[tuple, Record] = {}
     for rec in sorted(records, key=lambda r: str(r.get("timestamp", ""))):
-        by_key[tuple(str(rec.get(k)) for k in ID_FIELDS)] = rec
+        by_key[tuple(str(rec.get(k)) for k in (*ID_FIELDS, *extra))] = rec
     return sorted(by_key.values(), key=lambda r: str(r.get("timestamp", "")))
 
 
