@@ -15,11 +15,8 @@ import struct
 import threading
 import zlib
 from collections.abc import Iterator, Sequence
-from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Literal
 
-from ngm_service.core.errors import NgmServiceError
 from ngm_service.core.types import GraphUpdate, Keyframe
 from ngm_service.storage.records import (
     KIND_GRAPH,
@@ -28,82 +25,47 @@ from ngm_service.storage.records import (
     decode_payload,
     encode_graph,
 )
+from ngm_service.storage.wal_format import (
+    CRC_COVERED,
+    FORMAT_VERSION,
+    RECORD_HEADER,
+    RECORD_MAGIC,
+    SEGMENT_HEADER,
+    SEGMENT_MAGIC,
+    Frame,
+    Position,
+    Record,
+    RecordKind,
+    ReplayReport,
+    WalError,
+    fsync_dir,
+    read_segment,
+    write_all,
+)
+
+__all__ = [  # the framing lives in storage.wal_format; its names stay importable from here
+    "FORMAT_VERSION",
+    "KIND_GRAPH",
+    "KIND_KEYFRAME",
+    "RECORD_HEADER",
+    "RECORD_MAGIC",
+    "SEGMENT_HEADER",
+    "SEGMENT_MAGIC",
+    "Position",
+    "Record",
+    "RecordKind",
+    "ReplayReport",
+    "WalError",
+    "WriteAheadLog",
+    "fsync_dir",
+]
 
 _log = logging.getLogger(__name__)
 
-FORMAT_VERSION = 1
-SEGMENT_MAGIC = b"NGM-WAL\x00"
-SEGMENT_HEADER = struct.Struct("<8sII")  # magic, format version, reserved (0)
-RECORD_MAGIC = b"NGMR"
-RECORD_HEADER = struct.Struct("<4sBBHII")  # magic, version, kind, flags, payload length, crc32
-_CRC_COVERED = 12  # header bytes before the crc field; the crc covers them and the payload
-_MAX_PAYLOAD_BYTES = 1 << 30  # a larger declared length can only be garbage
 # what decoding a record with a good checksum can still raise (written by a buggy version)
 _DECODE_ERRORS = (ValueError, KeyError, TypeError, IndexError, struct.error, zlib.error)
 _SEGMENT_NAME = re.compile(r"^wal-(\d{6,})\.log$")
-RecordKind = Literal["keyframe", "graph"]
 _KIND_NAMES: dict[int, RecordKind] = {KIND_KEYFRAME: "keyframe", KIND_GRAPH: "graph"}
-
-
-class WalError(NgmServiceError):
-    """The log cannot be used as asked (locked by another process, unreadable record)."""
-
-
-@dataclass(frozen=True, order=True)
-class Position:
-    """A byte position in the log: records are ordered by (segment, offset)."""
-
-    segment: int
-    offset: int
-
-    def to_json(self) -> dict[str, int]:
-        """Plain dict for checkpoint metadata."""
-        return {"segment": self.segment, "offset": self.offset}
-
-    @classmethod
-    def from_json(cls, data: dict[str, int]) -> Position:
-        """Inverse of `to_json`."""
-        return cls(int(data["segment"]), int(data["offset"]))
-
-
-@dataclass(frozen=True)
-class Record:
-    """One replayed record: where it starts and ends, and what it holds."""
-
-    kind: RecordKind
-    position: Position
-    end: Position
-    value: Keyframe | GraphUpdate
-
-
-@dataclass
-class ReplayReport:
-    """Outcome of a replay or scan, filled in while it runs.
-
-    Attributes:
-        end: Position after the last intact record (framing and checksum) seen, or None.
-        records: Intact records seen.
-        warnings: One line per damaged or skipped record.
-        damaged: Start of the damage in each damaged segment (what truncation cuts).
-    """
-
-    end: Position | None = None
-    records: int = 0
-    warnings: list[str] = field(default_factory=list)
-    damaged: list[Position] = field(default_factory=list)
-
-    def warn(self, message: str) -> None:
-        """Log and keep a warning."""
-        _log.warning("write-ahead log: %s", message)
-        self.warnings.append(message)
-
-
-@dataclass(frozen=True)
-class _Frame:
-    position: Position
-    end: Position
-    kind: int
-    payload: bytes
 
 
 class WriteAheadLog:
@@ -161,7 +123,7 @@ class WriteAheadLog:
 
     def _append(self, kind: int, payload: bytes) -> Position:
         prefix = RECORD_HEADER.pack(RECORD_MAGIC, FORMAT_VERSION, kind, 0, len(payload), 0)
-        crc = zlib.crc32(payload, zlib.crc32(prefix[:_CRC_COVERED]))
+        crc = zlib.crc32(payload, zlib.crc32(prefix[:CRC_COVERED]))
         header = RECORD_HEADER.pack(RECORD_MAGIC, FORMAT_VERSION, kind, 0, len(payload), crc)
         with self._lock:
             if self._fd is None or self._offset >= self.segment_max_bytes:
@@ -169,7 +131,7 @@ class WriteAheadLog:
             assert self._fd is not None
             start = Position(self._segment, self._offset)
             try:
-                _write_all(self._fd, header + payload)
+                write_all(self._fd, header + payload)
                 os.fsync(self._fd)  # durable before the caller acknowledges
             except BaseException:
                 # The segment may now end in a partial record, and after a failed fsync its
@@ -187,7 +149,7 @@ class WriteAheadLog:
         self._segment = max(self.segment_indices(), default=0) + 1
         path = self._segment_path(self._segment)
         self._fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_APPEND, 0o644)
-        _write_all(self._fd, SEGMENT_HEADER.pack(SEGMENT_MAGIC, FORMAT_VERSION, 0))
+        write_all(self._fd, SEGMENT_HEADER.pack(SEGMENT_MAGIC, FORMAT_VERSION, 0))
         os.fsync(self._fd)
         fsync_dir(self.directory)  # the new file's name must survive a crash too
         self._offset = SEGMENT_HEADER.size
@@ -310,14 +272,14 @@ class WriteAheadLog:
         before: Position | None,
         *,
         quiet: bool = False,
-    ) -> Iterator[_Frame]:
+    ) -> Iterator[Frame]:
         for index in self.segment_indices():
             if (after is not None and index < after.segment) or (
                 before is not None and index > before.segment
             ):
                 continue
             start = after.offset if after is not None and index == after.segment else 0
-            for frame in _read_segment(self._segment_path(index), index, start, report, quiet):
+            for frame in read_segment(self._segment_path(index), index, start, report, quiet):
                 if before is not None and frame.position >= before:
                     return
                 report.end, report.records = frame.end, report.records + 1
@@ -339,60 +301,3 @@ class WriteAheadLog:
 
     def __exit__(self, *exc_info: object) -> None:
         self.close()
-
-
-def _read_segment(
-    path: Path, index: int, start: int, report: ReplayReport, quiet: bool
-) -> Iterator[_Frame]:
-    """Yield the intact frames of one segment from ``start``; note where damage begins."""
-
-    def damage(offset: int, why: str) -> None:
-        report.damaged.append(Position(index, offset))
-        if not quiet:
-            report.warn(f"{path.name}: {why} at byte {offset}; the rest of the segment is skipped")
-
-    with open(path, "rb") as file:
-        head = file.read(SEGMENT_HEADER.size)
-        if len(head) < SEGMENT_HEADER.size or SEGMENT_HEADER.unpack(head)[0] != SEGMENT_MAGIC:
-            damage(0, "bad segment header")
-            return
-        if SEGMENT_HEADER.unpack(head)[1] > FORMAT_VERSION:
-            damage(0, f"segment format v{SEGMENT_HEADER.unpack(head)[1]} is newer than ours")
-            return
-        size = os.fstat(file.fileno()).st_size
-        offset = max(start, SEGMENT_HEADER.size)
-        file.seek(offset)
-        while offset < size:
-            header = file.read(RECORD_HEADER.size)
-            if len(header) < RECORD_HEADER.size:
-                damage(offset, "truncated record header")
-                return
-            magic, _version, kind, _flags, length, crc = RECORD_HEADER.unpack(header)
-            if magic != RECORD_MAGIC or length > _MAX_PAYLOAD_BYTES:
-                damage(offset, "no record header")
-                return
-            if offset + RECORD_HEADER.size + length > size:
-                damage(offset, "truncated record")
-                return
-            payload = file.read(length)
-            if zlib.crc32(payload, zlib.crc32(header[:_CRC_COVERED])) != crc:
-                damage(offset, "checksum mismatch")
-                return
-            end = offset + RECORD_HEADER.size + length
-            yield _Frame(Position(index, offset), Position(index, end), kind, payload)
-            offset = end
-
-
-def _write_all(fd: int, data: bytes) -> None:
-    view = memoryview(data)
-    while view:
-        view = view[os.write(fd, view) :]
-
-
-def fsync_dir(directory: Path) -> None:
-    """fsync a folder, so that files created, renamed or deleted in it stay so after a crash."""
-    fd = os.open(directory, os.O_RDONLY)
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
