@@ -175,8 +175,8 @@ def stream_through_service(sc: LiveScenario, ngm: Any, args: argparse.Namespace,
 
 def run_live(args: argparse.Namespace) -> dict[str, Any]:
     """Run the benchmark described by ``live`` arguments; returns the record (not appended)."""
-    from ngm_service.bench.live_service import ServiceProcess
     from ngm_service.bench.live_tsdf import run_tsdf_live
+    from ngm_service.transport.service_process import ServiceProcess
 
     log = _Progress(args.quiet)
     t_start = time.perf_counter()

@@ -1,4 +1,4 @@
-"""A real ``ngm-service serve`` subprocess for the live benchmarks, always cleaned up.
+"""A real ``ngm-service serve`` subprocess (live benchmarks, soak), always cleaned up.
 
 The service runs exactly as a user starts it (``python -m ngm_service serve`` of this
 interpreter, continuous mode, its own embedded Zenoh router on a free loopback port), with
@@ -49,25 +49,40 @@ class ServiceProcess:
 
     Args:
         profile: Settings profile (``--profile``).
-        config: Extra settings YAML (``--config``), or None.
+        config: Extra settings YAML (``--config``): a file, or a dict of settings written to
+            ``<tmp>/settings.yaml``; None: none.
         log: Progress callback (one line per stage), or None.
         extra_args: More ``serve`` arguments.
+        prefix: Name prefix of the temporary folder ``tmp`` (the log, the settings, the data
+            dir; removed after a clean stop).
+        data_dir: Serve with ``--data-dir <tmp>/data`` (``self.data_dir``); else no data dir.
     """
 
     def __init__(
         self,
         profile: str = "cpu",
-        config: Path | None = None,
+        config: Path | dict[str, Any] | None = None,
         log: Callable[[str], None] | None = None,
         extra_args: tuple[str, ...] = (),
+        prefix: str = "ngm-live-",
+        data_dir: bool = False,
     ) -> None:
         self.endpoint = f"tcp/127.0.0.1:{free_loopback_port()}"
-        self.tmp = Path(tempfile.mkdtemp(prefix="ngm-live-"))
+        self.tmp = Path(tempfile.mkdtemp(prefix=prefix))
         self.log_path = self.tmp / "service.log"
         self._log = log or (lambda _msg: None)
         cmd = [sys.executable, "-m", "ngm_service", "serve", "--profile", profile]
+        if isinstance(config, dict):
+            import yaml
+
+            path = self.tmp / "settings.yaml"
+            path.write_text(yaml.safe_dump(config, sort_keys=False), encoding="utf-8")
+            config = path
         if config is not None:
             cmd += ["--config", str(config)]
+        self.data_dir: Path | None = self.tmp / "data" if data_dir else None
+        if self.data_dir is not None:
+            cmd += ["--data-dir", str(self.data_dir)]
         self.cmd = [*cmd, "--mode", "continuous", "--listen", self.endpoint, *extra_args]
         self.proc: subprocess.Popen[bytes] | None = None
         self.exit_code: int | None = None
