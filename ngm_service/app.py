@@ -1,7 +1,8 @@
 """Composition root: settings -> device -> mapper -> engine -> Zenoh session -> server.
 
-``start_service`` builds a running service (used by ``serve``, ``demo``, benchmarks and tests);
-``serve`` runs one until SIGINT/SIGTERM; ``status`` prints a running service's status as JSON.
+``start_service`` builds a running service (used by ``serve``, ``ngm_service.demo``, benchmarks
+and tests); ``serve`` runs one until SIGINT/SIGTERM; ``status`` prints a running service's status
+as JSON. Nothing here imports ``ngm_service.demo``: the demo uses this module, not the reverse.
 """
 
 from __future__ import annotations
@@ -16,6 +17,7 @@ from pathlib import Path
 from typing import Any
 
 from ngm_service.config import NgmSettings
+from ngm_service.process_setup import setup_logging, tune_allocator
 
 logger = logging.getLogger(__name__)
 
@@ -142,12 +144,6 @@ def apply_serve_args(args: argparse.Namespace, settings: NgmSettings) -> NgmSett
     return settings.model_copy(update=update)
 
 
-def _setup_logging(level: str) -> None:
-    logging.basicConfig(
-        level=level, stream=sys.stderr, format="%(asctime)s %(levelname)s %(name)s: %(message)s"
-    )
-
-
 def _status_line(service: RunningService) -> str:
     from ngm_service.engine import GetStatus
 
@@ -164,8 +160,8 @@ def _status_line(service: RunningService) -> str:
 def serve(args: argparse.Namespace, settings: NgmSettings) -> int:
     """Run the service until SIGINT/SIGTERM."""
     settings = apply_serve_args(args, settings)
-    _setup_logging(settings.log_level)
-    _tune_allocator()
+    setup_logging(settings.log_level)
+    tune_allocator()
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
@@ -202,23 +198,6 @@ def serve(args: argparse.Namespace, settings: NgmSettings) -> int:
         service.close()
     logger.info("bye")
     return 0
-
-
-def demo(args: argparse.Namespace, settings: NgmSettings) -> int:
-    """Run the end-to-end demo (see ``ngm_service.demo``)."""
-    from ngm_service.demo import run_demo
-
-    _setup_logging("WARNING")
-    _tune_allocator()
-    return run_demo(args, settings)
-
-
-def _tune_allocator() -> None:
-    # glibc unmaps and re-faults the large training temporaries every step; keeping them in
-    # the heap saves ~12% CPU per step (docs/profiles.md). Process-wide, so only here.
-    from ngm_service.training.allocator import tune_glibc_malloc
-
-    tune_glibc_malloc()
 
 
 def status(args: argparse.Namespace) -> int:

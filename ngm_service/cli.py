@@ -115,12 +115,14 @@ def main(argv: Sequence[str] | None = None) -> int:
             return 0
         if args.command == "check":
             return _check(args)
+        if args.command == "demo":
+            from ngm_service import demo
+
+            return demo.main(args, _settings(args))
         from ngm_service import app
 
         if args.command == "serve":
             return app.serve(args, _settings(args))
-        if args.command == "demo":
-            return app.demo(args, _settings(args))
         if args.command == "status":
             return app.status(args)
     except (SettingsError, IncompatibleState) as exc:  # bad settings, or a data dir of others
