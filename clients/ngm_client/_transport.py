@@ -4,7 +4,8 @@ from __future__ import annotations
 
 import json
 import logging
-from collections.abc import Sequence
+import threading
+from collections.abc import Callable, Sequence
 from typing import Any
 
 import zenoh
@@ -171,6 +172,60 @@ def liveliness_present(session: zenoh.Session, key: str, timeout_s: float) -> bo
         return any(r.ok is not None for r in session.liveliness().get(key, timeout=timeout_s))
     except zenoh.ZError:
         return False
+
+
+class LivelinessWatch:
+    """A liveliness subscriber that reports up/down transitions (see ``watch_liveliness``)."""
+
+    def __init__(self, callback: Callable[[bool], None]) -> None:
+        self._callback = callback
+        self._lock = threading.Lock()
+        self._state: bool | None = None
+        self.subscriber: Any = None
+
+    def report(self, up: bool, *, only_if_unknown: bool = False) -> None:
+        """Call the callback if ``up`` differs from the last state reported."""
+        with self._lock:
+            if self._state == up or (only_if_unknown and self._state is not None):
+                return
+            self._state = up
+            try:
+                self._callback(up)
+            except Exception:  # a caller's bug must not kill the zenoh callback thread
+                logger.exception("liveliness callback failed")
+
+    def on_sample(self, sample: zenoh.Sample) -> None:
+        """Zenoh callback: PUT = token declared, DELETE = gone."""
+        self.report(sample.kind == zenoh.SampleKind.PUT)
+
+    def undeclare(self) -> None:
+        """Stop watching."""
+        if self.subscriber is not None:
+            self.subscriber.undeclare()
+            self.subscriber = None
+
+
+def watch_liveliness(
+    session: zenoh.Session, key: str, callback: Callable[[bool], None], timeout_s: float = 1.0
+) -> LivelinessWatch:
+    """Call ``callback(True/False)`` now and whenever a liveliness token on ``key`` comes or goes.
+
+    The subscriber asks for history (tokens already declared arrive as PUT); when none arrived
+    and a liveliness query finds none either, ``callback(False)`` reports the initial state.
+
+    Raises:
+        NgmUnavailable: The session refused the subscriber (closed).
+    """
+    watch = LivelinessWatch(callback)
+    try:
+        watch.subscriber = session.liveliness().declare_subscriber(
+            key, watch.on_sample, history=True
+        )
+    except zenoh.ZError as exc:
+        raise NgmUnavailable(f"{key}: cannot watch liveliness: {exc}") from None
+    if not liveliness_present(session, key, timeout_s):
+        watch.report(False, only_if_unknown=True)
+    return watch
 
 
 def decode_reply(data: bytes, model: type[Any], key: str) -> Any:

@@ -1,6 +1,8 @@
 """``NgmClient``: what SLAM front-ends and planners import to talk to an NGM service.
 
-(Over 300 lines on purpose: one method per endpoint, each with its documented example.)
+The ingest calls (``add_keyframe``, ``update_graph``, ``send_frame_pose``) and their retry path
+live in ``ngm_client._ingest``, the subscriptions (``subscribe_events``, ``watch_service``) in
+``ngm_client._watch``; this module holds the connection, readiness, queries and admin.
 
 Example:
     >>> from ngm_client import NgmClient
@@ -12,32 +14,21 @@ Example:
 
 from __future__ import annotations
 
-import logging
 import time
-from collections.abc import Callable, Iterable, Mapping, Sequence
-from typing import Any, TypeVar
+from collections.abc import Sequence
+from typing import Any
 
 import numpy as np
 import zenoh
 
 from ngm_client import _transport as zt
-from ngm_client.errors import (
-    NgmBusy,
-    NgmError,
-    NgmInvalidRequest,
-    NgmNotReady,
-    NgmTimeout,
-    NgmUnavailable,
-)
-from ngm_client.results import Mesh, RenderedView, SdfQueryResult, as_intrinsics
+from ngm_client._ingest import IngestCalls, RetryPolicy
+from ngm_client._watch import WatchCalls
+from ngm_client.errors import NgmError, NgmInvalidRequest, NgmUnavailable
+from ngm_client.results import Mesh, RenderedView, SdfQueryResult, as_intrinsics, build_message
 from ngm_schemas import (
-    ENCODING,
     Ack,
     AdminRequest,
-    FrameMsg,
-    GraphUpdateMsg,
-    KeyframeMsg,
-    MapEvent,
     MapKeys,
     MeshReply,
     MeshRequest,
@@ -47,19 +38,13 @@ from ngm_schemas import (
     SdfRequest,
     StatusReply,
     StatusRequest,
-    decode,
     encode,
-    schema_error_from,
 )
 
-logger = logging.getLogger(__name__)
-
-M = TypeVar("M")
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
-_RETRYABLE = (NgmBusy, NgmUnavailable, NgmTimeout, NgmNotReady)
 
 
-class NgmClient:
+class NgmClient(IngestCalls, WatchCalls):
     """A connection to one map of an NGM service. Thread-safe; share one per process.
 
     Args:
@@ -69,8 +54,12 @@ class NgmClient:
         slow_timeout_s: Default timeout of mesh and render requests: the service's own
             deadline for them (``engine.slow_query_timeout_s``, 300 s), so that a big map's
             mesh is not given up by the client while the service still works on it.
-        ingest_retries: Attempts of an ingest call on BUSY / unavailable / timeout / not ready.
-        backoff_s: First retry delay; doubles per attempt, at most 2 s.
+        ingest_retry_s: How long an ingest call is resent on BUSY / unavailable / timeout /
+            not ready (no new attempt starts later than this after the first); then the last
+            error is raised. Long enough for a service or router restart, or a short partition.
+        ingest_retries: Also stop after this many attempts (1: never resend); None: only
+            ``ingest_retry_s`` bounds the retries.
+        backoff_s: First retry delay; doubles per attempt, at most 1 s.
         owns_session: Close the session in ``close``.
     """
 
@@ -81,7 +70,8 @@ class NgmClient:
         *,
         timeout_s: float = 10.0,
         slow_timeout_s: float = 300.0,
-        ingest_retries: int = 8,
+        ingest_retry_s: float = 30.0,
+        ingest_retries: int | None = None,
         backoff_s: float = 0.05,
         owns_session: bool = False,
     ) -> None:
@@ -89,8 +79,8 @@ class NgmClient:
         self.keys = MapKeys(map_id)
         self.timeout_s = timeout_s
         self.slow_timeout_s = slow_timeout_s
-        self.ingest_retries = max(1, ingest_retries)
-        self.backoff_s = backoff_s
+        attempts = None if ingest_retries is None else max(1, ingest_retries)
+        self.retry = RetryPolicy(budget_s=ingest_retry_s, attempts=attempts, backoff_s=backoff_s)
         self._owns_session = owns_session
 
     @classmethod
@@ -119,8 +109,8 @@ class NgmClient:
             root_ca_certificate: PEM file of the CA of the router's TLS certificate.
             connect_certificate: PEM client certificate for mutual TLS.
             connect_private_key: Its PEM private key.
-            **kwargs: ``timeout_s``, ``slow_timeout_s``, ``ingest_retries``, ``backoff_s`` (see
-                the class).
+            **kwargs: ``timeout_s``, ``slow_timeout_s``, ``ingest_retry_s``, ``ingest_retries``,
+                ``backoff_s`` (see the class).
 
         Returns:
             The client; close it (or use it as a context manager) when done.
@@ -208,113 +198,6 @@ class NgmClient:
         data = self._request(self.keys.status, StatusRequest(), timeout_s, zt.PRIORITY_INGEST)
         return zt.decode_reply(data, StatusReply, self.keys.status)
 
-    # ---- ingest ---------------------------------------------------------------------------
-
-    def add_keyframe(
-        self,
-        keyframe_id: int,
-        rgb: np.ndarray,
-        depth: np.ndarray,
-        intrinsics: Any,
-        T_W_C: np.ndarray,
-        *,
-        timestamp_s: float = 0.0,
-        depth_scale: float | None = None,
-        timeout_s: float | None = None,
-    ) -> Ack:
-        """Send a posed RGB-D keyframe; returns once the service has stored it.
-
-        Resent with back-off on BUSY, timeouts and unavailability; the service deduplicates by
-        ``keyframe_id`` (``Ack.duplicate`` is then true).
-
-        Args:
-            keyframe_id: Front-end id, unique per map.
-            rgb: uint8 ``[H, W, 3]``.
-            depth: float32 metres ``[H, W]`` (0 = missing), or uint16 with ``depth_scale``.
-            intrinsics: ``IntrinsicsMsg``, a dict or any object with fx, fy, cx, cy, width,
-                height.
-            T_W_C: 4x4 camera-to-world pose (OpenCV camera); its rotation must be orthonormal
-                within ``ngm_schemas.ROTATION_TOL`` (1e-2), the service re-orthonormalises it.
-            timestamp_s: Capture time.
-            depth_scale: Units per metre of uint16 depth (e.g. 1000).
-            timeout_s: Timeout of each attempt.
-
-        Returns:
-            The service's ``Ack``.
-
-        Example:
-            >>> ack = ngm.add_keyframe(7, rgb, depth_m, K, T_W_C)   # doctest: +SKIP
-            >>> ack.id, ack.duplicate
-            (7, False)
-        """
-        msg = _build(
-            KeyframeMsg,
-            keyframe_id=keyframe_id,
-            timestamp_s=timestamp_s,
-            T_W_C=np.asarray(T_W_C),
-            intrinsics=as_intrinsics(intrinsics),
-            rgb=np.ascontiguousarray(rgb),
-            depth=np.ascontiguousarray(depth),
-            depth_scale=depth_scale,
-        )
-        return self._ingest(self.keys.keyframe, msg, timeout_s)
-
-    def update_graph(
-        self,
-        seq: int,
-        poses_W_C: Mapping[int, np.ndarray],
-        *,
-        removed: Iterable[int] = (),
-        edges: Iterable[tuple[int, int, str]] = (),
-        timeout_s: float | None = None,
-    ) -> Ack:
-        """Send a pose-graph update (e.g. after a loop closure); fields move with keyframes.
-
-        Args:
-            seq: Monotonic update number (dedupe key).
-            poses_W_C: keyframe id -> new 4x4 camera-to-world pose (rotation orthonormal within
-                ``ngm_schemas.ROTATION_TOL``, re-orthonormalised by the service).
-            removed: Keyframe ids dropped from the graph.
-            edges: ``(from_id, to_id, kind)`` with kind odometry, loop or covisibility.
-            timeout_s: Timeout of each attempt.
-
-        Returns:
-            The service's ``Ack``.
-
-        Example:
-            >>> ngm.update_graph(1, {0: T0, 1: T1})   # doctest: +SKIP
-        """
-        msg = _build(
-            GraphUpdateMsg,
-            seq=seq,
-            poses=[{"keyframe_id": k, "T_W_C": np.asarray(T)} for k, T in poses_W_C.items()],
-            removed=list(removed),
-            edges=[{"from_id": a, "to_id": b, "kind": kind} for a, b, kind in edges],
-        )
-        return self._ingest(self.keys.graph, msg, timeout_s)
-
-    def send_frame_pose(
-        self, T_W_C: np.ndarray, *, frame_index: int = 0, timestamp_s: float = 0.0
-    ) -> None:
-        """Publish the tracking pose of the current frame (best effort, not acknowledged).
-
-        Example:
-            >>> ngm.send_frame_pose(T_W_C, frame_index=120)   # doctest: +SKIP
-        """
-        msg = _build(
-            FrameMsg, frame_index=frame_index, timestamp_s=timestamp_s, T_W_C=np.asarray(T_W_C)
-        )
-        try:
-            self.session.put(
-                self.keys.frame,
-                encode(msg),
-                encoding=ENCODING,
-                priority=zt.PRIORITY_INGEST,
-                congestion_control=zenoh.CongestionControl.DROP,
-            )
-        except zenoh.ZError as exc:
-            raise NgmUnavailable(f"{self.keys.frame}: {exc}") from None
-
     # ---- queries --------------------------------------------------------------------------
 
     def sdf(
@@ -348,7 +231,7 @@ class NgmClient:
                 f"invalid request: points_W: expected [N, 3] points, got shape {list(arr.shape)}"
             )
         pts = np.ascontiguousarray(arr.reshape(-1, 3))
-        req = _build(SdfRequest, points=pts, with_grad=with_grad, with_color=with_color)
+        req = build_message(SdfRequest, points=pts, with_grad=with_grad, with_color=with_color)
         data = self._request(self.keys.sdf, req, timeout_s, zt.PRIORITY_QUERY)
         return SdfQueryResult.from_reply(zt.decode_reply(data, SdfReply, self.keys.sdf))
 
@@ -375,7 +258,7 @@ class NgmClient:
             >>> ngm.mesh(0.02).save("map.ply")   # doctest: +SKIP
         """
         lo, hi = (None, None) if bounds is None else (list(bounds[0]), list(bounds[1]))
-        req = _build(
+        req = build_message(
             MeshRequest, voxel_size_m=voxel_size_m, bounds_min=lo, bounds_max=hi, format=format
         )  # type: ignore[arg-type]
         timeout_s = self.slow_timeout_s if timeout_s is None else timeout_s
@@ -408,7 +291,7 @@ class NgmClient:
         Example:
             >>> view = ngm.render(T_W_C, K, 320, 240)   # doctest: +SKIP
         """
-        req = _build(
+        req = build_message(
             RenderRequest,
             T_W_C=np.asarray(T_W_C),
             intrinsics=as_intrinsics(intrinsics, width, height),
@@ -418,7 +301,7 @@ class NgmClient:
         data = self._request(self.keys.render, req, timeout_s, zt.PRIORITY_BULK)
         return RenderedView.from_reply(zt.decode_reply(data, RenderReply, self.keys.render))
 
-    # ---- admin and events -----------------------------------------------------------------
+    # ---- admin -----------------------------------------------------------------------
 
     def save(self, timeout_s: float | None = None) -> Ack:
         """Ask the service to write a checkpoint to its data dir (``Ack.detail`` = path)."""
@@ -430,50 +313,8 @@ class NgmClient:
         data = self._request(self.keys.reset, AdminRequest(), timeout_s, zt.PRIORITY_INGEST)
         return zt.decode_reply(data, Ack, self.keys.reset)
 
-    def subscribe_events(self, callback: Callable[[MapEvent], None]) -> Any:
-        """Call ``callback(MapEvent)`` for every map change; undeclare the returned subscriber.
-
-        Example:
-            >>> sub = ngm.subscribe_events(lambda ev: print(ev.map_version))  # doctest: +SKIP
-        """
-
-        def on_sample(sample: zenoh.Sample) -> None:
-            try:
-                callback(decode(sample.payload.to_bytes(), MapEvent))
-            except Exception:  # a viewer's bug must not kill the zenoh callback thread
-                logger.exception("map event callback failed")
-
-        return self.session.declare_subscriber(self.keys.events, on_sample)
-
     # ---- plumbing -------------------------------------------------------------------------
 
     def _request(self, key: str, req: Any, timeout_s: float | None, priority: Any) -> bytes:
         timeout = self.timeout_s if timeout_s is None else timeout_s
         return zt.request(self.session, key, encode(req), timeout_s=timeout, priority=priority)
-
-    def _ingest(self, key: str, msg: Any, timeout_s: float | None) -> Ack:
-        payload = encode(msg)
-        timeout = self.timeout_s if timeout_s is None else timeout_s
-        delay = self.backoff_s
-        for attempt in range(1, self.ingest_retries + 1):
-            try:
-                data = zt.request(
-                    self.session, key, payload, timeout_s=timeout, priority=zt.PRIORITY_INGEST
-                )
-                return zt.decode_reply(data, Ack, key)
-            except _RETRYABLE as exc:
-                if attempt == self.ingest_retries:
-                    raise
-                logger.debug("%s attempt %d failed (%s); retry in %.2f s", key, attempt, exc, delay)
-                time.sleep(delay)
-                delay = min(2.0, delay * 2)
-        raise AssertionError("unreachable")  # pragma: no cover
-
-
-def _build(model: Callable[..., M], **fields: Any) -> M:
-    """Build a wire message; invalid arguments raise ``NgmInvalidRequest`` naming the field."""
-    try:
-        return model(**fields)
-    except ValueError as exc:  # pydantic's ValidationError is a ValueError
-        message = schema_error_from(exc).message if hasattr(exc, "errors") else str(exc)
-        raise NgmInvalidRequest(f"invalid request: {message}") from None

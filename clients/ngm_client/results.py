@@ -1,15 +1,19 @@
-"""Plain result types of ``NgmClient`` calls (numpy arrays, no wire models) and helpers."""
+"""Plain result types of ``NgmClient`` calls (numpy arrays, no wire models) and the helpers
+that build its requests (intrinsics, wire messages with the field named on a bad argument)."""
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 import numpy as np
 
 from ngm_client.errors import NgmInvalidRequest
 from ngm_schemas import IntrinsicsMsg, MeshReply, RenderReply, SdfReply, schema_error_from
+
+M = TypeVar("M")
 
 
 @dataclass(frozen=True)
@@ -168,3 +172,12 @@ def as_intrinsics(obj: Any, width: int | None = None, height: int | None = None)
         raise NgmInvalidRequest(
             f"invalid request: intrinsics: {schema_error_from(exc).message}"
         ) from None
+
+
+def build_message(model: Callable[..., M], **fields: Any) -> M:
+    """Build a wire message; invalid arguments raise ``NgmInvalidRequest`` naming the field."""
+    try:
+        return model(**fields)
+    except ValueError as exc:  # pydantic's ValidationError is a ValueError
+        message = schema_error_from(exc).message if hasattr(exc, "errors") else str(exc)
+        raise NgmInvalidRequest(f"invalid request: {message}") from None
