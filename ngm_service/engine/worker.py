@@ -22,57 +22,37 @@ unit that holds the map lock: an ingest command, a render band or mesh unit, or 
 of a training step (not the whole step). A mapper with ``mesh_steps(voxel_size_m, bounds)``
 (a generator that yields between block batches and returns the ``MeshResult``) is meshed in
 those batches; otherwise ``mesh`` is one unit and its duration is the bound.
+
+This module holds the loop and its choices; ``worker_lanes`` takes the work from each lane and
+``worker_execution`` runs a command (its future, the lockstep ack, the map events).
 """
 
 from __future__ import annotations
 
 import functools
 import logging
-import queue
 import threading
 import time
 from collections import deque
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager, nullcontext
-from dataclasses import dataclass
 from typing import Any
 
-from ngm_service.core.errors import DeadlineExceeded, NotReady
 from ngm_service.core.thread_priority import lower_thread_priority
-from ngm_service.engine.commands import (
-    ApplyGraphUpdate,
-    Command,
-    EngineEvent,
-    EngineStatus,
-    IngestKeyframe,
-    Lanes,
-    MapperLike,
-    QuerySdf,
-    ResetMap,
-    SaveMap,
-    SetFramePose,
-    device_memory_mb,
-)
+from ngm_service.engine.commands import Command, Lanes, MapperLike
 from ngm_service.engine.config import EngineConfig
 from ngm_service.engine.map_lock import MapLock
 from ngm_service.engine.query_batch import answer_batch
-from ngm_service.engine.slow_jobs import SlowJob, slow_job
+from ngm_service.engine.slow_jobs import SlowJob
+from ngm_service.engine.worker_execution import CommandExecution, EventCallback, Lockstep
+from ngm_service.engine.worker_lanes import LaneService
+
+__all__ = ["EventCallback", "Worker"]
 
 logger = logging.getLogger(__name__)
 
-EventCallback = Callable[[EngineEvent], None]
 
-
-@dataclass
-class _Lockstep:
-    """A keyframe whose ack waits for the training steps it is owed."""
-
-    command: Command
-    result: Any
-    steps_left: int
-
-
-class Worker:
+class Worker(LaneService, CommandExecution):
     """Runs commands and training on the calling thread (the engine starts it on its own).
 
     Args:
@@ -112,7 +92,7 @@ class Worker:
         self._save = save
         self.on_event = on_event
         self._slow: tuple[Command, SlowJob] | None = None
-        self._lockstep: _Lockstep | None = None
+        self._lockstep: Lockstep | None = None
         self._has_data = False
         self._last_event_s = 0.0
         self.iterations = 0
@@ -271,225 +251,3 @@ class Worker:
         if grace_left > 0:
             return min(self._cfg.idle_wait_s, grace_left)
         return self._cfg.idle_wait_s
-
-    # ---- lanes ----------------------------------------------------------------------------
-
-    def _serve_fast(self) -> bool:
-        """Serve the queries queued now (not those arriving meanwhile: under a continuous
-        stream of queries the turn must end so that ingest and training get their share)."""
-        served = False
-        for _ in range(max(1, self._lanes.fast.qsize())):
-            try:
-                cmd = self._lanes.fast.get_nowait()
-            except queue.Empty:
-                return served
-            served = True
-            self._execute(cmd, self._run_fast)
-        return served
-
-    def _slow_unit(self) -> bool:
-        if self._slow is None:
-            if self._lanes.ingest.qsize() or getattr(self.mapper, "prior_stale", 0):
-                # read your writes: a mesh or render starts once the keyframes and graph
-                # updates acknowledged before it are in the map (ingest drains in ~0.1 s
-                # each), and the priors a graph update left stale are fused again (~20 ms each)
-                return False
-            try:
-                cmd = self._lanes.slow.get_nowait()
-            except queue.Empty:
-                return False
-            if not self._start(cmd):
-                return True
-            self._slow = (cmd, slow_job(self.mapper, cmd, self._cfg.render_chunk_pixels))
-        cmd, job = self._slow
-        try:
-            with self.map_lock.write():
-                next(job)
-        except StopIteration as done:
-            self._slow = None
-            self.version = self.mapper.map_version
-            cmd.future.set_result(done.value)
-        except Exception as exc:  # the future carries it to the transport
-            self._slow = None
-            cmd.future.set_exception(exc)
-        return True
-
-    def _ingest_one(self) -> bool:
-        frame = self._lanes.take_frame()
-        if frame is not None:
-            with self.map_lock.write():
-                self._execute(frame, self._run_ingest)
-        try:
-            cmd = self._lanes.ingest.get_nowait()
-        except queue.Empty:
-            return frame is not None
-        # A mapper with a write guard holds the lock itself, only around the short changes of
-        # a keyframe's ingest (its back-projection and field planning take longer).
-        own_guard = isinstance(cmd, IngestKeyframe) and getattr(self.mapper, "write_guard", None)
-        with nullcontext() if own_guard else self.map_lock.write():
-            self._execute(cmd, self._run_ingest)
-        return True
-
-    def _train_one(self) -> bool:
-        if not self._has_data:
-            return False
-        if self._cfg.mode == "lockstep" and self._lockstep is None:
-            return False
-        t0 = time.perf_counter()
-        try:
-            self.mapper.train_step()
-        except NotReady:
-            self._has_data = False
-            return False
-        except Exception:  # a failing step must not kill the worker; it is logged once per step
-            logger.exception("training step failed")
-            self._fail_lockstep()
-            return False
-        now = time.perf_counter()
-        self.last_step_s = now - t0
-        self.step_times.append(now)
-        self.iterations += 1
-        self._lockstep_step()
-        self._maybe_training_event(now)
-        return True
-
-    # ---- execution ------------------------------------------------------------------------
-
-    @staticmethod
-    def _start(cmd: Command) -> bool:
-        if not cmd.future.set_running_or_notify_cancel():
-            return False
-        if cmd.expired():
-            cmd.future.set_exception(DeadlineExceeded("deadline passed while the request queued"))
-            return False
-        return True
-
-    def _execute(self, cmd: Command, run: Callable[[Command], Any]) -> None:
-        if self._start(cmd):
-            self._execute_started(cmd, run)
-
-    def _execute_started(self, cmd: Command, run: Callable[[Command], Any]) -> None:
-        try:
-            result = run(cmd)
-        except Exception as exc:  # the future carries it to the transport
-            cmd.future.set_exception(exc)
-            return
-        self.version = self.mapper.map_version
-        if result is not _DEFERRED:
-            cmd.future.set_result(result)
-
-    def _run_fast(self, cmd: Command) -> Any:
-        if isinstance(cmd, QuerySdf):
-            return self.mapper.sdf(cmd.p_W, with_grad=cmd.with_grad, with_color=cmd.with_color)
-        return self.engine_status()
-
-    def engine_status(self) -> EngineStatus:
-        """Counters of the map and the worker (worker thread, or the query thread under the
-        map lock)."""
-        now = time.perf_counter()
-        recent = [t for t in self.step_times if now - t <= 5.0]
-        span = now - recent[0] if len(recent) > 1 else 0.0
-        rate = (len(recent) - 1) / span if span > 0 else 0.0
-        self.check_memory()
-        return EngineStatus(
-            warnings=() if self.memory_warning is None else (self.memory_warning,),
-            map=self.mapper.status(),
-            device=self.device,
-            mode=self._cfg.mode,
-            queues=self._lanes.depths(),
-            iterations_per_s=rate,
-            uptime_s=time.monotonic() - self.started_s,
-            training=bool(self.step_times) and now - self.step_times[-1] < 1.0,
-            warming=self.warming,
-        )
-
-    def _run_ingest(self, cmd: Command) -> Any:
-        if isinstance(cmd, IngestKeyframe):
-            return self._ingest_keyframe(cmd)
-        if isinstance(cmd, ApplyGraphUpdate):
-            result = self.mapper.apply_graph_update(cmd.update)
-            if not result.duplicate:
-                self._emit(
-                    "graph", fields_moved=tuple(result.fields_moved), graph_seq=cmd.update.seq
-                )
-            return result
-        if isinstance(cmd, SetFramePose):
-            self.mapper.set_frame_pose(cmd.T_W_C, cmd.timestamp_s)
-            return None
-        if isinstance(cmd, SaveMap):
-            if self._save is None:
-                raise NotReady("the service has no data dir to save to")
-            return self._save(self.mapper.state_dict())
-        if isinstance(cmd, ResetMap):
-            self.mapper.reset()
-            self.check_memory()
-            self._has_data = False
-            self._emit("reset")
-            return None
-        raise TypeError(f"not an ingest command: {type(cmd).__name__}")
-
-    def check_memory(self) -> None:
-        """Refresh ``memory_warning``: set while the device is above its high-water mark."""
-        mem = device_memory_mb(self.device)
-        if mem is None or mem[1] <= 0 or mem[0] / mem[1] < self._cfg.memory_high_water:
-            self.memory_warning = None
-            return
-        bank = self.mapper.status().field_bank_mb
-        self.memory_warning = (
-            f"device memory {mem[0]:.0f} of {mem[1]:.0f} MB in use (field bank {bank:.0f} MB, "
-            f"high water {self._cfg.memory_high_water:.0%}): new keyframes are refused (BUSY)"
-        )
-
-    def _ingest_keyframe(self, cmd: IngestKeyframe) -> Any:
-        result = self.mapper.add_keyframe(cmd.keyframe)
-        self.check_memory()
-        if result.duplicate:
-            return result
-        self._has_data = True
-        self._emit(
-            "keyframe",
-            fields_added=tuple(result.fields_added),
-            keyframe_id=cmd.keyframe.keyframe_id,
-        )
-        if self._cfg.mode == "lockstep" and self._iterations_per_frame > 0:
-            self._lockstep = _Lockstep(cmd, result, self._iterations_per_frame)
-            return _DEFERRED
-        return result
-
-    # ---- lockstep -------------------------------------------------------------------------
-
-    def _lockstep_step(self) -> None:
-        if self._lockstep is None:
-            return
-        self._lockstep.steps_left -= 1
-        if self._lockstep.steps_left <= 0:
-            self._finish_lockstep()
-
-    def _finish_lockstep(self) -> None:
-        pending, self._lockstep = self._lockstep, None
-        self.version = self.mapper.map_version
-        if pending is not None:
-            pending.command.future.set_result(pending.result)
-
-    def _fail_lockstep(self) -> None:
-        # The keyframe is stored; only its training failed. Ack it so the client moves on.
-        self._finish_lockstep()
-
-    # ---- events ---------------------------------------------------------------------------
-
-    def _emit(self, kind: str, **kw: Any) -> None:
-        if self.on_event is None:
-            return
-        try:
-            self.on_event(EngineEvent(kind=kind, map_version=self.mapper.map_version, **kw))
-        except Exception:  # an observer must never break the worker
-            logger.exception("map event callback failed")
-
-    def _maybe_training_event(self, now: float) -> None:
-        if now - self._last_event_s >= self._cfg.event_interval_s:
-            self._last_event_s = now
-            self._emit("training")
-
-
-_DEFERRED = object()
-"""Marker: the command's future is resolved later (a lockstep keyframe)."""
