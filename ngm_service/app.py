@@ -96,6 +96,7 @@ def start_service(settings: NgmSettings, *, session: Any = None) -> RunningServi
         data_dir=settings.storage.data_dir,
         mesh_encoder=mesh_to_bytes,
         config_hash=config_hash(settings.model_dump(mode="json")),
+        storage=settings.storage,
     )
     engine.recover()
     engine.start()

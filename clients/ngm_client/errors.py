@@ -62,6 +62,11 @@ class NgmBusy(NgmError):
     """A queue of the service is full; retry after a back-off."""
 
 
+class NgmStorageFailed(NgmBusy):
+    """The service could not store the request in its data dir (disk full, I/O error): it
+    was not stored or acknowledged. Retried like BUSY; the map still answers queries."""
+
+
 class NgmNotReady(NgmError):
     """The service is up but cannot serve the request yet."""
 
@@ -78,6 +83,7 @@ _BY_CODE: dict[ErrorCode, type[NgmError]] = {
     ErrorCode.NOT_READY: NgmNotReady,
     ErrorCode.BUSY: NgmBusy,
     ErrorCode.TIMEOUT: NgmTimeout,
+    ErrorCode.STORAGE_FAILED: NgmStorageFailed,
     ErrorCode.UNAUTHORIZED: NgmServerError,
     ErrorCode.INTERNAL: NgmServerError,
 }

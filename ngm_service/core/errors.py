@@ -31,3 +31,8 @@ class DeadlineExceeded(NgmServiceError):
 
 class IncompatibleState(NgmServiceError):
     """Stored state (e.g. a checkpoint) that the current settings cannot load."""
+
+
+class StorageFailed(NgmServiceError):
+    """The data dir could not make a request durable (disk full, I/O error): nothing of it
+    was stored or acknowledged; the map and its queries go on, retry once space is back."""

@@ -70,6 +70,8 @@ class IngestKeyframe(Command):
     """Store a keyframe and instantiate its fields; resolves to the mapper's ingest result."""
 
     keyframe: Keyframe
+    writer: str | None = field(default=None, kw_only=True)
+    """The sending front-end's writer id (``engine.writer_lease``); None: anonymous."""
 
 
 @dataclass
@@ -77,6 +79,8 @@ class ApplyGraphUpdate(Command):
     """Move keyframes (and their fields); resolves to the mapper's graph result."""
 
     update: GraphUpdate
+    writer: str | None = field(default=None, kw_only=True)
+    """The sending front-end's writer id (``engine.writer_lease``); None: anonymous."""
 
 
 @dataclass

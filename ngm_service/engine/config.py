@@ -58,6 +58,10 @@ class EngineConfig(BaseModel):
     journal: bool = True
     """With a data dir: write every keyframe and graph update to the write-ahead log (fsynced)
     before it is acknowledged, and replay the log tail after the newest checkpoint at start."""
+    writer_lease_s: float = Field(30.0, gt=0)
+    """One front-end writes a map at a time: the first writer's lease lasts while its
+    liveliness token is up and this long after it went or after its last ingest; meanwhile
+    other writers get CONFLICT (``engine.writer_lease``)."""
     checkpoint_on_shutdown: bool = True
     """Write a checkpoint on a clean shutdown when a data dir is set."""
     warm_up_max_s: float = Field(300.0, ge=0)

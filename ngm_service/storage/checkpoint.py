@@ -100,6 +100,10 @@ def save_checkpoint(
 
     Returns:
         The checkpoint's path.
+
+    Raises:
+        OSError: Writing failed (e.g. disk full); the partial file is removed and the older
+            checkpoints are untouched.
     """
     import torch
 
@@ -123,12 +127,16 @@ def save_checkpoint(
     }
     head = json.dumps(meta, sort_keys=True).encode()
     final, temp = folder / f"ckpt-{sequence:06d}.ngmc", folder / f".ckpt-{sequence:06d}.tmp"
-    with open(temp, "wb") as file:
-        file.write(CHECKPOINT_MAGIC + _U32.pack(len(head)) + head)
-        file.write(payload)
-        file.flush()
-        os.fsync(file.fileno())
-    os.replace(temp, final)
+    try:
+        with open(temp, "wb") as file:
+            file.write(CHECKPOINT_MAGIC + _U32.pack(len(head)) + head)
+            file.write(payload)
+            file.flush()
+            os.fsync(file.fileno())
+        os.replace(temp, final)
+    except OSError:
+        temp.unlink(missing_ok=True)  # a full disk gets its space back; older files stay
+        raise
     fsync_dir(folder)
     _prune(folder, keep)
     return final

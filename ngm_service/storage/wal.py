@@ -146,12 +146,21 @@ class WriteAheadLog:
         self._take_lock()
         if self._fd is not None:
             os.close(self._fd)
+            self._fd = None
         self._segment = max(self.segment_indices(), default=0) + 1
         path = self._segment_path(self._segment)
-        self._fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_APPEND, 0o644)
-        write_all(self._fd, SEGMENT_HEADER.pack(SEGMENT_MAGIC, FORMAT_VERSION, 0))
-        os.fsync(self._fd)
-        fsync_dir(self.directory)  # the new file's name must survive a crash too
+        fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_APPEND, 0o600)
+        try:
+            write_all(fd, SEGMENT_HEADER.pack(SEGMENT_MAGIC, FORMAT_VERSION, 0))
+            os.fsync(fd)
+            fsync_dir(self.directory)  # the new file's name must survive a crash too
+        except BaseException:
+            # e.g. disk full: a segment without its header would swallow the records written
+            # after it (replay skips it as damaged), so it goes and the next append retries
+            os.close(fd)
+            path.unlink(missing_ok=True)
+            raise
+        self._fd = fd
         self._offset = SEGMENT_HEADER.size
 
     def _take_lock(self) -> None:

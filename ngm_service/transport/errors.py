@@ -11,6 +11,7 @@ from ngm_service.core.errors import (
     InvalidInput,
     NotReady,
     Overloaded,
+    StorageFailed,
     UnknownKeyframe,
 )
 
@@ -23,6 +24,7 @@ ERROR_CODES: tuple[tuple[type[Exception], ErrorCode], ...] = (
     (NotReady, ErrorCode.NOT_READY),
     (Overloaded, ErrorCode.BUSY),
     (DeadlineExceeded, ErrorCode.TIMEOUT),
+    (StorageFailed, ErrorCode.STORAGE_FAILED),
 )
 """Domain exception -> code, first match wins; anything else is INTERNAL."""
 

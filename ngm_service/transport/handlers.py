@@ -92,7 +92,7 @@ class Handlers:
     def keyframe(self, payload: bytes) -> bytes:
         """``KeyframeMsg`` -> ``Ack`` once the keyframe is stored (duplicates: ``duplicate``)."""
         msg = decode(payload, KeyframeMsg)
-        cmd = IngestKeyframe(convert.keyframe_from_wire(msg))
+        cmd = IngestKeyframe(convert.keyframe_from_wire(msg), writer=msg.writer_id)
         result = self.engine.call(cmd, self.info.ingest_timeout_s)
         ack = convert.ack(
             "keyframe",
@@ -105,7 +105,7 @@ class Handlers:
     def graph(self, payload: bytes) -> bytes:
         """``GraphUpdateMsg`` -> ``Ack`` once applied (a repeated ``seq``: ``duplicate``)."""
         msg = decode(payload, GraphUpdateMsg)
-        cmd = ApplyGraphUpdate(convert.graph_from_wire(msg))
+        cmd = ApplyGraphUpdate(convert.graph_from_wire(msg), writer=msg.writer_id)
         result = self.engine.call(cmd, self.info.ingest_timeout_s)
         ack = convert.ack(
             "graph", self.engine.map_version, id=msg.seq, duplicate=bool(result.duplicate)

@@ -99,6 +99,11 @@ class NgmServer:
         )
         self._entities.append(sub)
         self._spawn("ngm-rx-frame", self._frames, sub.handler)
+        self._entities.append(
+            self.session.liveliness().declare_subscriber(
+                self.keys.writers, self._writer_token, history=True
+            )
+        )
         self._spawn("ngm-events", self._publish_events)
         self.engine.set_event_callback(self.on_event)
         self._token = self.session.liveliness().declare_token(self.keys.alive)
@@ -173,6 +178,11 @@ class NgmServer:
             logger.warning("frame pose dropped (invalid): %s", exc)
         else:
             logger.debug("frame pose dropped (invalid): %s", exc)
+
+    def _writer_token(self, sample: zenoh.Sample) -> None:
+        """A writer's liveliness token came or went: its hold on the writer lease."""
+        writer = str(sample.key_expr).rsplit("/", 1)[-1]
+        self.engine.writer_presence(writer, sample.kind == zenoh.SampleKind.PUT)
 
     def on_event(self, event: EngineEvent) -> None:
         """Engine callback (worker thread): queue the event, drop it if the queue is full."""

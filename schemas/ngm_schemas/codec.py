@@ -56,9 +56,11 @@ def encode(model: BaseModel) -> bytes:
         model: Any wire model, usually a top-level message.
 
     Returns:
-        The payload bytes.
+        The payload bytes. Fields a message lists in ``OMIT_IF_NONE`` are left out while
+        None, so that a message not using a newer optional field reads as before.
     """
-    return msgpack.packb(model.model_dump(mode="python"), use_bin_type=True)
+    omitted = {n for n in getattr(model, "OMIT_IF_NONE", ()) if getattr(model, n) is None}
+    return msgpack.packb(model.model_dump(mode="python", exclude=omitted), use_bin_type=True)
 
 
 def _refuse_ext(code: int, data: bytes) -> Any:

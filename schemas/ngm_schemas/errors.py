@@ -37,6 +37,10 @@ class ErrorCode(str, Enum):
     TIMEOUT = "TIMEOUT"
     """The service gave up on the request before finishing it."""
 
+    STORAGE_FAILED = "STORAGE_FAILED"
+    """The service's data dir could not store the request (disk full, I/O error): it was not
+    stored and not acknowledged; the map still answers queries. Retry once space is back."""
+
     UNAUTHORIZED = "UNAUTHORIZED"
     """The caller may not perform this operation."""
 

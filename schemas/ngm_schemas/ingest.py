@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from typing import Annotated, Any, Literal
+from typing import Annotated, Any, ClassVar, Literal
 
 import numpy as np
 from pydantic import Field, model_validator
@@ -16,12 +16,19 @@ __all__ = [
     "MAX_GRAPH_EDGES",
     "MAX_GRAPH_POSES",
     "MAX_IMAGE_SIDE",
+    "WRITER_ID_PATTERN",
     "FrameMsg",
     "GraphEdgeMsg",
     "GraphUpdateMsg",
     "KeyframeMsg",
     "KeyframePose",
 ]
+
+WRITER_ID_PATTERN = r"^[A-Za-z0-9_-]{1,64}$"
+"""A front-end's writer id (``NgmClient`` sends its Zenoh session id); a key chunk of the
+writer's liveliness token ``ngm/<map>/writer/<writer_id>``."""
+
+WriterId = Annotated[str, Field(pattern=WRITER_ID_PATTERN)]
 
 MAX_IMAGE_SIDE = 4096
 """Largest keyframe width or height, pixels."""
@@ -40,6 +47,8 @@ DepthImage = Annotated[
 
 class KeyframeMsg(WireMessage):
     """An RGB-D keyframe with its current pose estimate; acknowledged, idempotent by id."""
+
+    OMIT_IF_NONE: ClassVar[tuple[str, ...]] = ("writer_id",)
 
     keyframe_id: NonNegInt
     """Front-end keyframe id; resending the same id is a no-op (``Ack.duplicate``)."""
@@ -64,6 +73,10 @@ class KeyframeMsg(WireMessage):
 
     depth_scale: Annotated[float, Field(gt=0.0, allow_inf_nan=False)] | None = None
     """Depth units per metre (1000, 5000, 6553.5, ...); required iff ``depth`` is uint16."""
+
+    writer_id: WriterId | None = None
+    """Who sends it: one writer per map holds a lease; another one's keyframes are refused
+    with CONFLICT (docs/protocol.md, "One writer"). None counts as the writer ``anonymous``."""
 
     @model_validator(mode="after")
     def _check_images(self) -> KeyframeMsg:
@@ -124,6 +137,8 @@ class GraphEdgeMsg(WireModel):
 class GraphUpdateMsg(WireMessage):
     """A pose-graph update (e.g. after a loop closure); acknowledged, deduplicated by ``seq``."""
 
+    OMIT_IF_NONE: ClassVar[tuple[str, ...]] = ("writer_id",)
+
     seq: NonNegInt
     """Monotonic update number; an older or repeated ``seq`` is not applied twice."""
 
@@ -135,6 +150,9 @@ class GraphUpdateMsg(WireMessage):
 
     edges: list[GraphEdgeMsg] = Field(default=[], max_length=MAX_GRAPH_EDGES)
     """Optional edges of the graph."""
+
+    writer_id: WriterId | None = None
+    """Who sends it (as ``KeyframeMsg.writer_id``): another writer's updates get CONFLICT."""
 
     @model_validator(mode="after")
     def _check_ids(self) -> GraphUpdateMsg:

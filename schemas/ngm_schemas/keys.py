@@ -114,3 +114,12 @@ class MapKeys:
     def alive(self) -> str:
         """Liveliness token, present while the service is up."""
         return f"{self.prefix}/alive"
+
+    @property
+    def writers(self) -> str:
+        """Liveliness tokens of the front-ends writing this map (``writer(id)``)."""
+        return f"{self.prefix}/writer/*"
+
+    def writer(self, writer_id: str) -> str:
+        """Liveliness token of one writer, declared while its session is open."""
+        return f"{self.prefix}/writer/{writer_id}"
