@@ -3,6 +3,9 @@
 The engine worker and ``ngm-bench`` drive a ``Mapper``; nothing here is thread-safe (one owner).
 Ingest is idempotent: keyframes are deduplicated by id and graph updates by ``seq`` (an update
 whose seq is not newer than the last applied one is reported as a duplicate and ignored).
+
+This module builds the map and holds training and the queries; ``mapper_ingest`` changes the
+map from ingest and ``mapper_state`` reports and saves it (both mixed into ``Mapper``).
 """
 
 from __future__ import annotations
@@ -10,33 +13,20 @@ from __future__ import annotations
 import threading
 import time
 from collections.abc import Generator
-from contextlib import AbstractContextManager, nullcontext
-from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 import torch
 
 from ngm_service.core.errors import InvalidInput
-from ngm_service.core.geometry import backproject_depth
-from ngm_service.core.types import (
-    GraphUpdate,
-    Intrinsics,
-    Keyframe,
-    MapStatus,
-    MeshResult,
-    RenderResult,
-    SdfResult,
-    StepReport,
-)
+from ngm_service.core.types import Intrinsics, MeshResult, RenderResult, SdfResult, StepReport
+from ngm_service.engine.mapper_ingest import GraphResult, IngestResult, MapIngest
+from ngm_service.engine.mapper_state import MapState
 from ngm_service.map import cpu_kernels
 from ngm_service.map.anchoring import Anchors
 from ngm_service.map.config import MapConfig
 from ngm_service.map.field_bank import FieldBank
-from ngm_service.map.instantiation import add_planned_fields, plan_fields
 from ngm_service.map.neighbours import FieldIndex
-from ngm_service.map.prior_fusion import fuse_into_bank
-from ngm_service.map.prior_upkeep import StoredView, refuse_slot, stale_slots
 from ngm_service.queries.config import QueryConfig
 from ngm_service.queries.mesh import MeshCache, extract_mesh_steps
 from ngm_service.queries.render import render_view
@@ -45,29 +35,12 @@ from ngm_service.queries.visibility import seen_mask
 from ngm_service.storage.capped_store import build_keyframe_store
 from ngm_service.storage.config import StorageConfig
 from ngm_service.training.config import TrainingConfig
-from ngm_service.training.trainer import Trainer, WriteGuard, observed_fields
+from ngm_service.training.trainer import Trainer, WriteGuard
+
+__all__ = ["GraphResult", "IngestResult", "Mapper"]  # the results live in mapper_ingest
 
 
-@dataclass(frozen=True)
-class IngestResult:
-    """Outcome of ``add_keyframe``."""
-
-    keyframe_id: int
-    fields_added: tuple[int, ...]
-    duplicate: bool
-
-
-@dataclass(frozen=True)
-class GraphResult:
-    """Outcome of ``apply_graph_update`` (``apply_s``: wall time of the update)."""
-
-    seq: int
-    fields_moved: tuple[int, ...]
-    duplicate: bool
-    apply_s: float = 0.0
-
-
-class Mapper:
+class Mapper(MapIngest, MapState):
     """The neural graph map and everything that reads or writes it.
 
     Args:
@@ -163,135 +136,6 @@ class Mapper:
         service works meanwhile, eager and slower, and reports itself not ready yet."""
         return self.trainer.compiling()
 
-    # ------------------------------------------------------------------ ingest
-    def add_keyframe(self, kf: Keyframe) -> IngestResult:
-        """Store a keyframe, create the fields it needs, and make it the current frame."""
-        kid = int(kf.keyframe_id)
-        if kid in self.store:
-            return IngestResult(kid, (), True)
-        # The heavy parts only read the map and run outside the write guard, so that queries
-        # on another thread wait only for the short changes.
-        T_W_C = np.asarray(kf.T_W_C, np.float64)
-        depth = np.asarray(kf.depth_m, np.float32)
-        it = kf.intrinsics
-        intr = torch.tensor([it.fx, it.fy, it.cx, it.cy], dtype=torch.float64)
-        points_W = backproject_depth(
-            torch.from_numpy(depth),
-            intr,
-            torch.from_numpy(T_W_C),
-            self.map_cfg.min_depth_m,
-            self.map_cfg.max_depth_m,
-            self.map_cfg.instantiation_stride,
-        )
-        seen = self.anchors.observed_by(T_W_C, depth, it)  # existing fields it observes
-        centers = plan_fields(self.bank, points_W, self._rng)
-        with self._guard():
-            self.store.add(kf)
-            self.anchors.add_keyframe(kid, T_W_C)
-            self.anchors.observe(kid, seen)  # closest rule: adopt the fields it is closer to
-            new_ids = add_planned_fields(self.bank, self.anchors, kid, centers)
-            self.trainer.on_fields_added(new_ids)
-        observed = observed_fields(self.bank, T_W_C, depth, it).cpu()
-        with self._guard():
-            self._observed = observed
-            fused = fuse_into_bank(self.bank, kid, T_W_C, it, depth, kf.rgb)
-            self.mesh_cache.mark_dirty(np.concatenate([new_ids.cpu().numpy(), observed, fused]))
-            self._last_camera = (it, depth)
-            self.map_version += 1
-        return IngestResult(kid, tuple(int(i) for i in new_ids.tolist()), False)
-
-    def apply_graph_update(self, upd: GraphUpdate) -> GraphResult:
-        """Move keyframes (and their fields) to the corrected poses; remove deleted keyframes."""
-        seq = int(upd.seq)
-        if self.last_graph_seq is not None and seq <= self.last_graph_seq:
-            return GraphResult(seq, (), True)
-        t0 = time.perf_counter()
-        known = set(self.store.ids())
-        poses = {int(k): T for k, T in upd.poses_W_C.items() if int(k) in known}
-        removed = {int(k) for k in upd.removed if int(k) in known}
-        moved = self.anchors.apply_graph_update(poses, sorted(removed))
-        for k, T in poses.items():
-            if k not in removed:
-                self.store.set_pose(k, T)
-        for k in removed:
-            self.store.remove(k)
-        moved_ids = moved.cpu().tolist()
-        self._mark_prior_stale(removed)
-        self.mesh_cache.dirty.update(moved_ids)
-        self.last_graph_seq = seq
-        self.map_version += 1
-        return GraphResult(seq, tuple(moved_ids), False, time.perf_counter() - t0)
-
-    def _mark_prior_stale(self, removed: set[int]) -> None:
-        """Queue the fields whose prior holds data that no longer fits the graph (moved
-        relative to the field, or from a removed keyframe) for re-fusion."""
-        prior = self.bank.prior
-        if prior is None:
-            return
-        stale = [s for k in removed for s in prior.forget_keyframe(k)]
-        poses = {k: self.anchors.keyframe_pose(k) for k in self.anchors.keyframe_ids()}
-        stale += stale_slots(prior, self.bank.T_W_F, poses, self.map_cfg.prior.refuse_tolerance_m)
-        self._prior_stale.update(dict.fromkeys(stale))
-
-    @property
-    def prior_stale(self) -> int:
-        """Fields whose prior waits to be fused again (:meth:`maintain_prior`)."""
-        return len(self._prior_stale)
-
-    def maintain_prior(self, max_fields: int = 1) -> int:
-        """Fuse up to ``max_fields`` stale fields again from their contributors at the current
-        poses (``map.prior_upkeep``); returns how many were fused."""
-        done = 0
-        while self._prior_stale and done < max_fields:
-            slot = next(iter(self._prior_stale))
-            del self._prior_stale[slot]
-            if not bool(self.bank.alive[slot]):
-                continue
-            cfg = self.map_cfg
-            with self._guard():
-                refuse_slot(
-                    self.bank.prior, slot, self.bank.T_W_F, self._stored_view,
-                    self.bank.truncation_m, (cfg.min_depth_m, cfg.max_depth_m),
-                )  # fmt: skip
-                self.mesh_cache.mark_dirty([slot])
-                self.map_version += 1
-            done += 1
-        return done
-
-    def _stored_view(self, keyframe_id: int) -> StoredView | None:
-        """A stored keyframe at its current pose, for re-fusion (None once removed)."""
-        if keyframe_id not in self.store:
-            return None
-        slot = torch.tensor([self.store.slot(keyframe_id)])
-        fx, fy, cx, cy = (float(v) for v in self.store.intrinsics(slot)[0])
-        H, W = self.store.image_hw
-        return StoredView(
-            self.store.pose(keyframe_id),
-            Intrinsics(fx, fy, cx, cy, W, H),
-            self.store.depth_image(keyframe_id),
-            self.store.rgb_image(keyframe_id),
-        )
-
-    def set_frame_pose(self, T_W_C: np.ndarray, timestamp_s: float) -> None:
-        """Tracking pose of the current frame: fields in its view are sampled preferentially.
-
-        Without the frame's depth, the last keyframe's depth image is used at the new pose.
-        """
-        del timestamp_s
-        T_W_C = np.asarray(T_W_C, np.float64)
-        if self._last_camera is None or T_W_C.shape != (4, 4) or not np.isfinite(T_W_C).all():
-            return  # nothing to relate it to, or tracking lost
-        it, depth = self._last_camera
-        self._observed = observed_fields(self.bank, np.asarray(T_W_C, np.float64), depth, it).cpu()
-
-    @property
-    def observed_field_ids(self) -> torch.Tensor:
-        """Fields seen in the current frame (what the trainer samples preferentially)."""
-        return self._observed
-
-    def _guard(self) -> AbstractContextManager:
-        return self.write_guard() if self.write_guard is not None else nullcontext()
-
     # ---------------------------------------------------------------- training
     def train_step(self) -> StepReport:
         """One training step over the stored keyframes."""
@@ -377,70 +221,3 @@ class Mapper:
             geometry_factor=self.map_cfg.geometry_factor,
             with_normals=True,
         )
-
-    def status(self) -> MapStatus:
-        """Counters for status replies."""
-        kf = self.store.stats()
-        steps = self.bank.iterations[self.bank.alive_ids()].cpu().numpy()
-        return MapStatus(
-            keyframes=len(self.store),
-            fields=int(self.bank.alive.sum()),
-            iterations=self.iterations,
-            map_version=self.map_version,
-            last_graph_seq=self.last_graph_seq,
-            field_bank_mb=self.bank.memory_mb(),
-            keyframe_store_mb=self.store.memory_mb(),
-            keyframes_in_ram=kf.keyframes_in_ram,
-            keyframes_spilled=kf.keyframes_spilled,
-            keyframe_spill_mb=kf.spill_mb,
-            field_steps_min=int(steps.min()) if len(steps) else 0,
-            field_steps_median=float(np.median(steps)) if len(steps) else 0.0,
-        )
-
-    def keyframe_ids(self) -> list[int]:
-        """Ids of the stored keyframes (ascending)."""
-        return self.store.ids()
-
-    # ------------------------------------------------------------------- state
-    def state_dict(self) -> dict[str, Any]:
-        """Everything needed to restore the map (checkpoints)."""
-        return {
-            "bank": self.bank.state_dict(),
-            "anchors": _numpy_to_tensors(self.anchors.state_dict()),
-            "store": self.store.state_dict(),
-            "trainer": self.trainer.state_dict(),
-            "counters": {
-                "map_version": self.map_version,
-                "last_graph_seq": self.last_graph_seq,
-                "iterations": self.iterations,
-            },
-            "rng": self._rng.bit_generator.state,
-            # which fields the current frame sees steers training: without it, the steps after
-            # a restart would differ from those without one
-            "observed": self._observed.cpu().clone(),
-        }
-
-    def load_state_dict(self, state: dict[str, Any]) -> None:
-        """Restore from :meth:`state_dict` (same settings)."""
-        self.reset()
-        self.bank.load_state_dict(state["bank"])
-        self.anchors.load_state_dict(state["anchors"])
-        self.store.load_state_dict(state["store"])
-        self.trainer.load_state_dict(state["trainer"])
-        counters = state["counters"]
-        self.map_version = int(counters["map_version"])
-        self.last_graph_seq = counters["last_graph_seq"]
-        self.iterations = int(counters["iterations"])
-        self._rng.bit_generator.state = state["rng"]
-        self._observed = state.get("observed", torch.zeros(0, dtype=torch.long)).long()
-        self.index = FieldIndex(self.bank, kernels=self.query_cfg.cpu_kernels)
-
-
-def _numpy_to_tensors(state: Any) -> Any:
-    """numpy arrays (at any depth) as tensors: checkpoints load with ``weights_only=True``,
-    which refuses pickled numpy arrays (``Anchors.load_state_dict`` takes either)."""
-    if isinstance(state, np.ndarray):
-        return torch.from_numpy(state.copy())
-    if isinstance(state, dict):
-        return {k: _numpy_to_tensors(v) for k, v in state.items()}
-    return state
