@@ -30,6 +30,7 @@ from ngm_service.bench.bench_plots import (  # noqa: E402
 )
 from ngm_service.bench.report_ablation import section_ablation  # noqa: E402
 from ngm_service.bench.report_live import section_live  # noqa: E402
+from ngm_service.bench.report_soak import section_soak  # noqa: E402
 from ngm_service.bench.report_tables import (  # noqa: E402
     Record,
     ends,
@@ -396,6 +397,7 @@ def build_report(results_dir: Path, out_md: Path, img_dir: Path | None = None) -
         *section_speed(res, img),
         *section_query(res, img),
         *section_scale(res, img),
+        *section_soak(res, img, _IMG, _NOT_RUN),
         *section_gpu(res),
     ]
     text = "\n".join(lines).replace(_IMG, _rel(img, out_md.parent)) + "\n"

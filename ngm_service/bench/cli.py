@@ -1,5 +1,5 @@
 """``ngm-bench``: benchmarks of the method and the service (``live``, ``suite``, ``quality``,
-``query``, ``loop``, ``speed``, ``scale``)."""
+``query``, ``loop``, ``speed``, ``scale``, ``ablation``, ``soak``)."""
 
 from __future__ import annotations
 
@@ -12,6 +12,7 @@ from ngm_service.bench.ablation import add_ablation_parser
 from ngm_service.bench.live import add_live_parser
 from ngm_service.bench.loop import add_loop_parser
 from ngm_service.bench.scale import add_scale_parser
+from ngm_service.bench.soak import add_soak_parser
 from ngm_service.bench.speed import add_speed_parser
 from ngm_service.bench.suite import add_suite_parser
 
@@ -98,6 +99,7 @@ def build_parser() -> argparse.ArgumentParser:
     add_live_parser(sub)
     add_suite_parser(sub)
     add_ablation_parser(sub)
+    add_soak_parser(sub)
     for name in NOT_IMPLEMENTED:
         s = sub.add_parser(name, help="not implemented yet")
         s.add_argument("rest", nargs=argparse.REMAINDER)
@@ -110,7 +112,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.command in NOT_IMPLEMENTED:
         print(f"ngm-bench {args.command}: not implemented yet", file=sys.stderr)
         return EXIT_NOT_IMPLEMENTED
-    if args.command in ("speed", "scale", "loop", "live", "suite", "ablation"):
+    if args.command in ("speed", "scale", "loop", "live", "suite", "ablation", "soak"):
         return args.run(args) or 0
     if args.command == "query":
         return _query(args)

@@ -158,6 +158,7 @@ def _fill(results: Path) -> None:
     for name, end, settled in (("all levers", 0.975, 0.99), ("no prior", 0.05, 0.3)):
         rec = _live_record() | {"ablation": name, "end_f1_5cm": end, "settled_f1_5cm": settled}
         append_result("ablation", rec | {"stream_s": 10.0, "fields": 66}, results)
+    append_result("soak", _soak_record(), results)
 
 
 def _live_record() -> dict:
@@ -170,6 +171,37 @@ def _live_record() -> dict:
     rec |= {"settled_field_steps_median": 20.0, "settled_field_steps_min": 9}
     rec |= {"map_mib_per_m2": 1.25, "tsdf": {"f1_5cm": 0.97, "f1_5cm_ghosted": 0.71}}
     return rec
+
+
+def _soak_record() -> dict:
+    """A ``soak`` record: made-up samples (the map grows until 20 s) through ``summarise``."""
+    from ngm_service.transport.soak_monitor import summarise
+
+    samples = [
+        {"t_s": float(t), "rss_mb": 1000.0 + min(t, 20) * 10 + (t == 40) * 50, "fields": min(t, 20)}
+        | {"keyframes": 5 * t, "acked": 5 * t + 2, "sdf_p50_ms": 15.0, "sdf_p99_ms": 60.0}
+        | {"rss_hwm_mb": 1300.0, "field_bank_mb": 300.0, "keyframe_store_mb": 32.0}
+        | {"checkpoints": min(3, t // 10), "checkpoint_seq": t // 10, "checkpoint_mb": 90.0}
+        | {"wal_mb": 10.0 + t % 20, "wal_segments": 2, "spill_mb": 5.0}
+        for t in range(0, 61, 5)
+        ]  # fmt: skip
+    timeline = {k: [row[k] for row in samples] for k in samples[0]}
+    rec = {"bench": "soak", "target_s": 60.0, "seconds": 60.2, "clients": 8, "points": 1000}
+    rec |= {"ingest_hz": 5.0, "queries": 9000, "sdf_p50_ms": 15.0, "sdf_p99_ms": 61.0}
+    rec |= {"busy": 0, "errors": {}, "ingest_errors": {}, "wrong_answers": 0, "device": "cpu"}
+    rec |= {"profile": "cpu", "wal_segments_deleted": 4, "timeline": timeline}
+    rec["service_settings"] = {"storage": {"keyframe_ram_mb": 32.0, "wal_compaction": True}}
+    return rec | summarise(samples)
+
+
+def test_soak_summary_judges_rss_after_the_map_stopped_growing() -> None:
+    rec = _soak_record()
+    assert rec["map_stopped_growing_s"] == 20.0 and rec["rss_mb_at_growth_stop"] == 1200.0
+    assert rec["rss_mb_max_after_growth"] == 1250.0
+    assert rec["rss_max_over_start_after_growth"] == round(1250 / 1200, 3)
+    assert rec["rss_peak_over_start_after_growth"] == round(1300 / 1200, 3)
+    assert rec["checkpoints_written"] == 6 and rec["checkpoints_kept"] == 3
+    assert rec["ingest_backlog_max"] == 2 and rec["wal_mb_max"] == 25.0
 
 
 def test_empty_results_say_not_run_yet_and_do_not_crash(tmp_path: Path) -> None:
@@ -186,7 +218,8 @@ def test_empty_results_say_not_run_yet_and_do_not_crash(tmp_path: Path) -> None:
     assert (
         "_Not run yet: `ngm-bench ablation --scene SPEC [--poses gt|drift-closed] --json`._" in text
     )
-    assert text.count("Not run yet") == 8
+    assert "_Not run yet: `ngm-bench soak --seconds 1800`._" in text
+    assert text.count("Not run yet") == 9
     assert "no GPU was lent" in text
     assert (tmp_path / "docs" / "benchmarks.md").read_text() == text
     assert not list((tmp_path / "docs" / "img").glob("*.png"))
@@ -241,7 +274,12 @@ def test_full_report_has_tables_provenance_and_plots(tmp_path: Path) -> None:
     assert "| 10 → 150 | 1201 → 1240 |" in text
     # ablation: one row per variant, F1 against seconds drawn
     assert "| apartment2-seed0 | drift-closed | no prior | 0.05 | 0.3 | 10 | 10 |" in text
+    # soak: RSS at the stop and after, checkpoints, log, the bar; the timeline drawn
+    assert "| 60 | 8 x 1000 | 5 | 9000 | 15 / 61 | 60 | 0 | 0 | 0 | 20 | 300 | 20 |" in text
+    assert "| 1000 → 1200 → 1250 | 1.042 | 1.083 | 2 | 6 / 3 | 25 / 10 | 4 | yes |" in text
+    assert "storage.keyframe_ram_mb=32.0, storage.wal_compaction=True" in text
     for png in (
+        "soak_rss",
         "f1_vs_time",
         "loop_f1",
         "graph_update",
