@@ -12,7 +12,11 @@ told (the last error is raised) when it did not end in time.
 
 from __future__ import annotations
 
+import contextlib
 import logging
+import os
+import re
+import socket
 import time
 from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass
@@ -22,14 +26,48 @@ import numpy as np
 import zenoh
 
 from ngm_client import _transport as zt
-from ngm_client.errors import NgmBusy, NgmNotReady, NgmTimeout, NgmUnavailable
+from ngm_client.errors import (
+    NgmBusy,
+    NgmInvalidRequest,
+    NgmNotReady,
+    NgmTimeout,
+    NgmUnavailable,
+)
 from ngm_client.results import as_intrinsics, build_message
-from ngm_schemas import ENCODING, Ack, FrameMsg, GraphUpdateMsg, KeyframeMsg, MapKeys, encode
+from ngm_schemas import (
+    ENCODING,
+    WRITER_ID_PATTERN,
+    Ack,
+    FrameMsg,
+    GraphUpdateMsg,
+    KeyframeMsg,
+    MapKeys,
+    encode,
+)
 
 logger = logging.getLogger(__name__)
 
 RETRYABLE = (NgmBusy, NgmUnavailable, NgmTimeout, NgmNotReady)
 """Errors after which an ingest call is resent (the service may be restarting, or busy)."""
+
+
+def default_writer_id() -> str:
+    """``<host>-<pid>``, reduced to the characters a writer id may hold (at most 64)."""
+    host = re.sub(r"[^A-Za-z0-9_-]", "-", socket.gethostname())[:40] or "host"
+    return f"{host}-{os.getpid()}"
+
+
+def check_writer_id(writer_id: str) -> str:
+    """``writer_id`` if it matches ``ngm_schemas.WRITER_ID_PATTERN``.
+
+    Raises:
+        NgmInvalidRequest: It does not (names the pattern).
+    """
+    if not isinstance(writer_id, str) or re.fullmatch(WRITER_ID_PATTERN, writer_id) is None:
+        raise NgmInvalidRequest(
+            f"invalid request: writer_id: {writer_id!r} does not match {WRITER_ID_PATTERN}"
+        )
+    return writer_id
 
 
 @dataclass(frozen=True)
@@ -120,6 +158,8 @@ class IngestCalls:
     keys: MapKeys
     timeout_s: float
     retry: RetryPolicy
+    writer_id: str
+    _writer_token: Any
 
     def add_keyframe(
         self,
@@ -170,6 +210,7 @@ class IngestCalls:
             rgb=np.ascontiguousarray(rgb),
             depth=np.ascontiguousarray(depth),
             depth_scale=depth_scale,
+            writer_id=self.writer_id,
         )
         return self._ingest(self.keys.keyframe, msg, timeout_s)
 
@@ -206,6 +247,7 @@ class IngestCalls:
             poses=[{"keyframe_id": k, "T_W_C": np.asarray(T)} for k, T in poses_W_C.items()],
             removed=list(removed),
             edges=[{"from_id": a, "to_id": b, "kind": kind} for a, b, kind in edges],
+            writer_id=self.writer_id,
         )
         return self._ingest(self.keys.graph, msg, timeout_s)
 
@@ -232,5 +274,24 @@ class IngestCalls:
             raise NgmUnavailable(f"{self.keys.frame}: {exc}") from None
 
     def _ingest(self, key: str, msg: Any, timeout_s: float | None) -> Ack:
+        self._declare_writer_token()
         timeout = self.timeout_s if timeout_s is None else timeout_s
         return send_acked(self.session, key, encode(msg), timeout_s=timeout, policy=self.retry)
+
+    def _declare_writer_token(self) -> None:
+        """Before the first write: the liveliness token that holds this writer's lease on
+        the map while the session lives (the service watches ``ngm/<m>/writer/*``)."""
+        if self._writer_token is not None:
+            return
+        try:
+            self._writer_token = self.session.liveliness().declare_token(
+                self.keys.writer(self.writer_id)
+            )
+        except zenoh.ZError as exc:  # the lease then lasts only writer_lease_s per write
+            logger.warning("writer token not declared: %s", exc)
+
+    def _release_writer_token(self) -> None:
+        token, self._writer_token = self._writer_token, None
+        if token is not None:
+            with contextlib.suppress(zenoh.ZError):  # a closed session took the token along
+                token.undeclare()

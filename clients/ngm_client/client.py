@@ -22,7 +22,7 @@ import numpy as np
 import zenoh
 
 from ngm_client import _transport as zt
-from ngm_client._ingest import IngestCalls, RetryPolicy
+from ngm_client._ingest import IngestCalls, RetryPolicy, check_writer_id, default_writer_id
 from ngm_client._watch import WatchCalls
 from ngm_client.errors import NgmError, NgmInvalidRequest, NgmUnavailable
 from ngm_client.results import Mesh, RenderedView, SdfQueryResult, as_intrinsics, build_message
@@ -60,6 +60,9 @@ class NgmClient(IngestCalls, WatchCalls):
         ingest_retries: Also stop after this many attempts (1: never resend); None: only
             ``ingest_retry_s`` bounds the retries.
         backoff_s: First retry delay; doubles per attempt, at most 1 s.
+        writer_id: Who this client writes the map as (one writer per map, docs/client.md
+            "One writer per map"); default ``<host>-<pid>``: every client of one process is
+            the same writer. Give a front-end a stable id to keep its lease across restarts.
         owns_session: Close the session in ``close``.
     """
 
@@ -73,6 +76,7 @@ class NgmClient(IngestCalls, WatchCalls):
         ingest_retry_s: float = 30.0,
         ingest_retries: int | None = None,
         backoff_s: float = 0.05,
+        writer_id: str | None = None,
         owns_session: bool = False,
     ) -> None:
         self.session = session
@@ -81,6 +85,8 @@ class NgmClient(IngestCalls, WatchCalls):
         self.slow_timeout_s = slow_timeout_s
         attempts = None if ingest_retries is None else max(1, ingest_retries)
         self.retry = RetryPolicy(budget_s=ingest_retry_s, attempts=attempts, backoff_s=backoff_s)
+        self.writer_id = default_writer_id() if writer_id is None else check_writer_id(writer_id)
+        self._writer_token: Any = None
         self._owns_session = owns_session
 
     @classmethod
@@ -110,7 +116,7 @@ class NgmClient(IngestCalls, WatchCalls):
             connect_certificate: PEM client certificate for mutual TLS.
             connect_private_key: Its PEM private key.
             **kwargs: ``timeout_s``, ``slow_timeout_s``, ``ingest_retry_s``, ``ingest_retries``,
-                ``backoff_s`` (see the class).
+                ``backoff_s``, ``writer_id`` (see the class).
 
         Returns:
             The client; close it (or use it as a context manager) when done.
@@ -140,7 +146,8 @@ class NgmClient(IngestCalls, WatchCalls):
         return cls(session, map_id, owns_session=True, **kwargs)
 
     def close(self) -> None:
-        """Close the session if this client opened it."""
+        """Withdraw the writer token; close the session if this client opened it."""
+        self._release_writer_token()
         if self._owns_session:
             self.session.close()
 

@@ -16,6 +16,7 @@ from ngm_client import (
     NgmNotFound,
     NgmNotReady,
     NgmServerError,
+    NgmStorageFailed,
     NgmTimeout,
     NgmUnsupportedVersion,
 )
@@ -29,6 +30,7 @@ EXPECTED = {
     ErrorCode.NOT_READY: NgmNotReady,
     ErrorCode.BUSY: NgmBusy,
     ErrorCode.TIMEOUT: NgmTimeout,
+    ErrorCode.STORAGE_FAILED: NgmStorageFailed,
     ErrorCode.UNAUTHORIZED: NgmServerError,
     ErrorCode.INTERNAL: NgmServerError,
 }

@@ -114,7 +114,8 @@ def _oversize(rng: random.Random) -> tuple[str, str, bytes]:
 def test_fuzz_every_endpoint(fuzz_service: Any, zrouter: str, zclient: Any, frames: list) -> None:
     t0 = time.monotonic()
     rng = random.Random(SEED)
-    ngm = NgmClient.connect(zrouter, timeout_s=30.0)
+    # the raw payloads carry no writer id: the seeding client writes as the same writer
+    ngm = NgmClient.connect(zrouter, timeout_s=30.0, writer_id="anonymous")
     try:
         ngm.wait_until_ready(30.0)
         _seed_map(ngm, frames)
