@@ -113,28 +113,31 @@ def plot_soak(rec: Record, path: Path) -> Path | None:
     ax.set_ylim(bottom=0)
     title = f"soak, {fmt(rec.get('seconds'), 0)} s (dashed: the map stops growing)"
     ax.set_title(title, fontsize=9)
-    ax2.plot(*_series(tl, "fields"), label="fields", color="C2")
+    handles = ax2.plot(*_series(tl, "fields"), label="fields", color="C2")
     ax2.set_ylabel("fields")
     right = ax2.twinx()
-    right.plot(*_series(tl, "keyframes"), label="keyframes in the map", color="C4")
-    right.plot(*_series(tl, "acked"), label="keyframes acknowledged", color="C5", lw=0.8)
+    handles += right.plot(*_series(tl, "keyframes"), label="keyframes in the map", color="C4")
+    handles += right.plot(*_series(tl, "acked"), label="keyframes acknowledged", color="C5", lw=0.8)
     right.set_ylabel("keyframes")
-    ax2.legend(handles=[*ax2.get_lines()[:1], *right.get_lines()], fontsize=7, loc="upper left")
+    ax2.legend(handles=handles, fontsize=7, loc="upper left")
     ax3.plot(*_series(tl, "sdf_p99_ms"), label="SDF p99 per window", color="C1")
     ax3.plot(*_series(tl, "sdf_p50_ms"), label="SDF p50 per window", color="C0", lw=0.8)
     ax3.axhline(P99_BAR_MS, color="red", ls=":", lw=0.8, label=f"{P99_BAR_MS:g} ms")
     ax3.set_ylabel(f"ms ({rec.get('points')} points)")
     ax3.set_ylim(bottom=0)
+    handles = []
     for key, name in (("wal_mb", "log"), ("checkpoint_mb", "checkpoints"), ("spill_mb", "spill")):
-        ax4.plot(*_series(tl, key), label=f"{name} MiB")
+        handles += ax4.plot(*_series(tl, key), label=f"{name} MiB")
     ck = ax4.twinx()
-    ck.step(*_series(tl, "checkpoints"), where="post", color="k", lw=0.8, label="checkpoints kept")
+    handles += ck.step(*_series(tl, "checkpoints"), where="post", color="k", lw=0.8,
+                       label="checkpoints kept")  # fmt: skip
     ck.set_ylabel("checkpoints kept")
     ck.set_ylim(bottom=0)
+    ck.yaxis.get_major_locator().set_params(integer=True)
     ax4.set_ylabel("MiB on disk")
     ax4.set_ylim(bottom=0)
     ax4.set_xlabel("seconds since the load started")
-    ax4.legend(handles=[*ax4.get_lines(), *ck.get_lines()], fontsize=7, loc="upper left")
+    ax4.legend(handles=handles, fontsize=7, loc="upper left")
     for a in (ax, ax3):
         a.legend(fontsize=7, loc="upper left")
     for a in (ax, ax2, ax3, ax4):
