@@ -35,6 +35,7 @@ import os
 import sys
 import threading
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -62,6 +63,7 @@ def run_soak(
     service_pid: int | None = None,
     data_dir: Path | None = None,
     client_kwargs: dict[str, Any] | None = None,
+    progress: Callable[[str], None] | None = None,
 ) -> dict[str, Any]:
     """Run the soak against a service and report.
 
@@ -81,6 +83,7 @@ def run_soak(
         service_pid: Pid of the service when it runs here (RSS from ``/proc``).
         data_dir: The service's data dir when readable here (checkpoints, log, spill).
         client_kwargs: Extra ``NgmClient.connect`` options (e.g. credentials).
+        progress: Called with a progress line about once a minute, or None.
 
     Returns:
         The report (JSON-serialisable).
@@ -101,7 +104,9 @@ def run_soak(
             ingest.add_keyframe(first_id + k, rgb, depth, K, T)
         st0 = ingest.status()
         tally, t0 = Tally(acked_before=2), time.monotonic()
-        sampler = Sampler(ingest.status, tally.take_window, every_s, service_pid, data_dir)
+        sampler = Sampler(
+            ingest.status, tally.take_window, every_s, service_pid, data_dir, progress
+        )
         sampler.start()
         stop_at = t0 + seconds
         threads = [
@@ -203,14 +208,17 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--json", action="store_true", help="print JSON only")
 
 
-def run_from_args(args: argparse.Namespace, log: Any = None) -> dict[str, Any]:
-    """Run the soak the options describe: against ``--connect``, or a service started here."""
+def run_from_args(
+    args: argparse.Namespace, log: Callable[[str], None] | None = None
+) -> dict[str, Any]:
+    """Run the soak the options describe: against ``--connect``, or a service started here
+    (``log``: progress lines, or None)."""
     from ngm_service.transport.service_process import ServiceProcess
 
     opts = {"clients": args.clients, "points": args.points, "ingest_hz": args.ingest_hz}
     opts |= {"size": tuple(args.size), "map_id": args.map_id, "first_id": args.first_id}
     opts |= {"growth_fraction": args.growth_fraction, "corridor_m": args.corridor_m}
-    opts["sample_s"] = args.sample_s
+    opts |= {"sample_s": args.sample_s, "progress": log}
     if args.connect:
         return run_soak(args.connect, args.seconds, **opts)
     settings = soak_settings(

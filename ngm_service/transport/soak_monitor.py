@@ -96,6 +96,7 @@ class Sampler(threading.Thread):
         every_s: Seconds between samples.
         pid: Process id of the service, when this machine runs it (RSS from ``/proc``).
         data_dir: The service's data dir, when readable here.
+        progress: Called with a one-line summary of about one sample a minute, or None.
     """
 
     def __init__(
@@ -105,9 +106,10 @@ class Sampler(threading.Thread):
         every_s: float,
         pid: int | None = None,
         data_dir: Path | None = None,
+        progress: Callable[[str], None] | None = None,
     ) -> None:
         super().__init__(name="soak-sampler", daemon=True)
-        self._status, self._take = status, take_window
+        self._status, self._take, self._progress = status, take_window, progress
         self.every_s, self.pid, self.data_dir = every_s, pid, data_dir
         self.samples: list[dict[str, Any]] = []
         self.errors: Counter[str] = Counter()
@@ -156,6 +158,9 @@ class Sampler(threading.Thread):
             self.wal_seen.update(disk["wal_segments"])
             s |= disk | {"wal_segments": len(disk["wal_segments"])}
         self.samples.append(s)
+        every = max(1, round(60 / self.every_s))
+        if self._progress is not None and (len(self.samples) - 1) % every == 0:
+            self._progress(_line(s))
 
     def timeline(self) -> dict[str, list[Any]]:
         """The samples as columns (``t_s``, ``rss_mb``, ``fields``, ``wal_mb``, ...)."""
@@ -169,6 +174,16 @@ class Sampler(threading.Thread):
             present = set(data_dir_usage(self.data_dir)["wal_segments"])
             out["wal_segments_deleted"] = len(self.wal_seen - present)
         return out
+
+
+def _line(s: dict[str, Any]) -> str:
+    """One progress line of a sample."""
+    text = f"t={s['t_s']:.0f}s rss={s['rss_mb']} MiB fields={s['fields']}"
+    text += f" keyframes={s['keyframes']} (acked {s['acked']}) sdf p99={s['sdf_p99_ms']} ms"
+    if "wal_mb" in s:
+        text += f" checkpoints={s['checkpoints']} (newest {s['checkpoint_seq']})"
+        text += f" log={s['wal_mb']} MiB"
+    return text
 
 
 def growth_stop_index(fields: list[int | None]) -> int | None:
