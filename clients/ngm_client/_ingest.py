@@ -26,6 +26,7 @@ import numpy as np
 import zenoh
 
 from ngm_client import _transport as zt
+from ngm_client._identity import ServiceIdentity
 from ngm_client.errors import (
     NgmBusy,
     NgmInvalidRequest,
@@ -96,6 +97,7 @@ def send_acked(
     *,
     timeout_s: float,
     policy: RetryPolicy,
+    identity: ServiceIdentity | None = None,
     clock: Callable[[], float] = time.monotonic,
     sleep: Callable[[float], None] = time.sleep,
 ) -> Ack:
@@ -107,6 +109,7 @@ def send_acked(
         payload: The encoded message; every attempt sends exactly these bytes.
         timeout_s: Timeout of each attempt.
         policy: Retry budget and back-off.
+        identity: Accept only replies of this service's session.
         clock: Monotonic clock (tests).
         sleep: Sleep function (tests).
 
@@ -126,7 +129,12 @@ def send_acked(
         attempt += 1
         try:
             data = zt.request(
-                session, key, payload, timeout_s=timeout_s, priority=zt.PRIORITY_INGEST
+                session,
+                key,
+                payload,
+                timeout_s=timeout_s,
+                priority=zt.PRIORITY_INGEST,
+                identity=identity,
             )
             ack: Ack = zt.decode_reply(data, Ack, key)
         except RETRYABLE as exc:
@@ -159,6 +167,7 @@ class IngestCalls:
     timeout_s: float
     retry: RetryPolicy
     writer_id: str
+    identity: ServiceIdentity
     _writer_token: Any
 
     def add_keyframe(
@@ -276,7 +285,14 @@ class IngestCalls:
     def _ingest(self, key: str, msg: Any, timeout_s: float | None) -> Ack:
         self._declare_writer_token()
         timeout = self.timeout_s if timeout_s is None else timeout_s
-        return send_acked(self.session, key, encode(msg), timeout_s=timeout, policy=self.retry)
+        return send_acked(
+            self.session,
+            key,
+            encode(msg),
+            timeout_s=timeout,
+            policy=self.retry,
+            identity=self.identity,
+        )
 
     def _declare_writer_token(self) -> None:
         """Before the first write: the liveliness token that holds this writer's lease on

@@ -10,6 +10,7 @@ from typing import Any
 
 import zenoh
 
+from ngm_client._identity import ServiceIdentity
 from ngm_client.errors import NgmServerError, NgmTimeout, NgmUnavailable, error_from_reply
 from ngm_schemas import ENCODING, ErrorReply, SchemaError, decode
 
@@ -121,6 +122,7 @@ def request(
     *,
     timeout_s: float,
     priority: zenoh.Priority,
+    identity: ServiceIdentity | None = None,
 ) -> bytes:
     """One query, one answer: the reply's payload, or the matching ``NgmError``.
 
@@ -130,15 +132,21 @@ def request(
         payload: Encoded request.
         timeout_s: Longest wait for the reply.
         priority: Zenoh priority of the query (its reply inherits it).
+        identity: Accept only the reply of this service's session (others are refused
+            with a warning); None accepts the first reply.
 
     Returns:
         The reply payload.
 
     Raises:
-        NgmUnavailable: No reply at all (no service, or it died).
+        NgmUnavailable: No reply at all (no service, or it died), or only replies of
+            other sessions than ``identity``'s.
         NgmTimeout: Zenoh's own timeout.
         NgmError: The service's error reply, mapped by code.
     """
+    expected = None if identity is None else identity.expected(min(timeout_s, 5.0))
+    refused = 0
+    reply = None
     try:
         replies = session.get(
             key,
@@ -148,12 +156,25 @@ def request(
             priority=priority,
             congestion_control=zenoh.CongestionControl.BLOCK,
             consolidation=zenoh.ConsolidationMode.NONE,
+            # every matching queryable gets it: BEST_MATCHING may stick to an impostor's,
+            # and the service's own reply would then never come
+            target=zenoh.QueryTarget.ALL,
         )
-        reply = next(iter(replies), None)
+        for candidate in replies:
+            replier = candidate.replier_id  # None: zenoh's own (timeout) error
+            if identity is not None and replier is not None and str(replier.zid) != expected:
+                identity.refused(key, str(replier.zid))
+                refused += 1
+                continue
+            reply = candidate
+            break
     except zenoh.ZError as exc:
         raise NgmUnavailable(f"{key}: {exc}") from None
     if reply is None:
-        raise NgmUnavailable(f"{key}: no service answered")
+        if identity is not None and expected is not None:
+            identity.forget(expected)  # restarted with a new session id? discover again
+        others = f" (refused {refused} replies of other sessions)" if refused else ""
+        raise NgmUnavailable(f"{key}: no service answered{others}")
     if reply.ok is not None:
         return reply.ok.payload.to_bytes()
     err = reply.err
@@ -183,10 +204,10 @@ class LivelinessWatch:
         self._state: bool | None = None
         self.subscriber: Any = None
 
-    def report(self, up: bool, *, only_if_unknown: bool = False) -> None:
+    def report(self, up: bool) -> None:
         """Call the callback if ``up`` differs from the last state reported."""
         with self._lock:
-            if self._state == up or (only_if_unknown and self._state is not None):
+            if self._state == up:
                 return
             self._state = up
             try:
@@ -210,21 +231,23 @@ def watch_liveliness(
 ) -> LivelinessWatch:
     """Call ``callback(True/False)`` now and whenever a liveliness token on ``key`` comes or goes.
 
-    The subscriber asks for history (tokens already declared arrive as PUT); when none arrived
-    and a liveliness query finds none either, ``callback(False)`` reports the initial state.
+    The state now comes from a liveliness query made *before* the subscriber is declared: one
+    made just after a session's first liveliness subscriber is answered locally, before the
+    router has sent the tokens it knows, and finds none (seen with eclipse-zenoh 1.10: every
+    time on a fresh session). The subscriber asks for history too (tokens declared meanwhile
+    arrive as PUT); repeats of the state are dropped.
 
     Raises:
         NgmUnavailable: The session refused the subscriber (closed).
     """
     watch = LivelinessWatch(callback)
+    watch.report(liveliness_present(session, key, timeout_s))
     try:
         watch.subscriber = session.liveliness().declare_subscriber(
             key, watch.on_sample, history=True
         )
     except zenoh.ZError as exc:
         raise NgmUnavailable(f"{key}: cannot watch liveliness: {exc}") from None
-    if not liveliness_present(session, key, timeout_s):
-        watch.report(False, only_if_unknown=True)
     return watch
 
 

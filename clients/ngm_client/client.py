@@ -22,6 +22,7 @@ import numpy as np
 import zenoh
 
 from ngm_client import _transport as zt
+from ngm_client._identity import ServiceIdentity
 from ngm_client._ingest import IngestCalls, RetryPolicy, check_writer_id, default_writer_id
 from ngm_client._watch import WatchCalls
 from ngm_client.errors import NgmError, NgmInvalidRequest, NgmUnavailable
@@ -63,6 +64,9 @@ class NgmClient(IngestCalls, WatchCalls):
         writer_id: Who this client writes the map as (one writer per map, docs/client.md
             "One writer per map"); default ``<host>-<pid>``: every client of one process is
             the same writer. Give a front-end a stable id to keep its lease across restarts.
+        service_id: The Zenoh session id of the service to accept replies from; default:
+            discovered from its token ``ngm/<m>/svc/<id>`` (again after it restarted). A reply
+            of any other session is refused (docs/client.md "Only the service answers").
         owns_session: Close the session in ``close``.
     """
 
@@ -77,6 +81,7 @@ class NgmClient(IngestCalls, WatchCalls):
         ingest_retries: int | None = None,
         backoff_s: float = 0.05,
         writer_id: str | None = None,
+        service_id: str | None = None,
         owns_session: bool = False,
     ) -> None:
         self.session = session
@@ -87,6 +92,7 @@ class NgmClient(IngestCalls, WatchCalls):
         self.retry = RetryPolicy(budget_s=ingest_retry_s, attempts=attempts, backoff_s=backoff_s)
         self.writer_id = default_writer_id() if writer_id is None else check_writer_id(writer_id)
         self._writer_token: Any = None
+        self.identity = ServiceIdentity(session, self.keys, service_id)
         self._owns_session = owns_session
 
     @classmethod
@@ -116,7 +122,7 @@ class NgmClient(IngestCalls, WatchCalls):
             connect_certificate: PEM client certificate for mutual TLS.
             connect_private_key: Its PEM private key.
             **kwargs: ``timeout_s``, ``slow_timeout_s``, ``ingest_retry_s``, ``ingest_retries``,
-                ``backoff_s``, ``writer_id`` (see the class).
+                ``backoff_s``, ``writer_id``, ``service_id`` (see the class).
 
         Returns:
             The client; close it (or use it as a context manager) when done.
@@ -324,4 +330,11 @@ class NgmClient(IngestCalls, WatchCalls):
 
     def _request(self, key: str, req: Any, timeout_s: float | None, priority: Any) -> bytes:
         timeout = self.timeout_s if timeout_s is None else timeout_s
-        return zt.request(self.session, key, encode(req), timeout_s=timeout, priority=priority)
+        return zt.request(
+            self.session,
+            key,
+            encode(req),
+            timeout_s=timeout,
+            priority=priority,
+            identity=self.identity,
+        )

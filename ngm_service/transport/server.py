@@ -64,7 +64,7 @@ class NgmServer:
         self._entities: list[Any] = []
         self._threads: list[threading.Thread] = []
         self._events: queue.Queue[EngineEvent | None] = queue.Queue(_EVENT_QUEUE)
-        self._token: Any = None
+        self._tokens: list[Any] = []
         self._closed = threading.Event()
         self._frame_warned_s = float("-inf")
 
@@ -106,7 +106,11 @@ class NgmServer:
         )
         self._spawn("ngm-events", self._publish_events)
         self.engine.set_event_callback(self.on_event)
-        self._token = self.session.liveliness().declare_token(self.keys.alive)
+        live = self.session.liveliness()
+        self._tokens = [
+            live.declare_token(self.keys.service(str(self.session.zid()))),  # who answers
+            live.declare_token(self.keys.alive),
+        ]
         logger.info("serving map %r under %s/**", self.cfg.map_id, self.keys.prefix)
 
     def close(self, timeout_s: float = 10.0) -> None:
@@ -119,8 +123,9 @@ class NgmServer:
             return
         self._closed.set()
         self.engine.set_event_callback(None)
-        if self._token is not None:
-            self._token.undeclare()
+        for token in self._tokens:
+            token.undeclare()
+        self._tokens = []
         for entity in self._entities:
             try:
                 entity.undeclare()

@@ -116,6 +116,16 @@ class MapKeys:
         return f"{self.prefix}/alive"
 
     @property
+    def services(self) -> str:
+        """Liveliness tokens ``service(session_id)``: clients accept replies from that session
+        only."""
+        return f"{self.prefix}/svc/*"
+
+    def service(self, session_id: str) -> str:
+        """Liveliness token of the map's service, named by its Zenoh session id."""
+        return f"{self.prefix}/svc/{session_id}"
+
+    @property
     def writers(self) -> str:
         """Liveliness tokens of the front-ends writing this map (``writer(id)``)."""
         return f"{self.prefix}/writer/*"

@@ -36,11 +36,17 @@ EXPECTED = {
 }
 
 
+def _service_token(server: zenoh.Session) -> object:
+    """This stand-in answers as the map's service: its token names its session."""
+    return server.liveliness().declare_token(MapKeys().service(str(server.zid())))
+
+
 def test_every_error_code_has_its_exception(zclient) -> None:
     assert set(EXPECTED) == set(ErrorCode)
     server = zclient()
     codes = iter(list(EXPECTED))
     qbl = server.declare_queryable(MapKeys().status, zenoh.handlers.FifoChannel(4))
+    token = _service_token(server)
 
     def serve() -> None:
         for code in EXPECTED:
@@ -61,14 +67,17 @@ def test_every_error_code_has_its_exception(zclient) -> None:
     finally:
         t.join(10.0)
         qbl.undeclare()
+        token.undeclare()
 
 
 def test_zenoh_timeout_is_ngm_timeout(zclient) -> None:
     server = zclient()
     qbl = server.declare_queryable(MapKeys().status, zenoh.handlers.FifoChannel(4))
+    token = _service_token(server)  # kept: a dropped token is undeclared
     ngm = NgmClient(zclient())
     with pytest.raises(NgmTimeout):  # the queryable holds the query and never answers
         ngm.status(timeout_s=0.3)
     with qbl.handler.recv():
         pass
     qbl.undeclare()
+    token.undeclare()
