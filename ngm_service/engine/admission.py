@@ -32,6 +32,10 @@ from ngm_service.engine.journal import Journal
 from ngm_service.engine.ledger import IngestLedger
 from ngm_service.engine.writer_lease import WriterLease
 
+RESERVED_INGEST_SLOTS = 2
+"""Ingest-queue room beyond ``ingest_queue_size`` that only save and reset may use, so that
+a front-end keeping the queue full never starves the periodic checkpoint."""
+
 
 def enqueue(lanes: Lanes, cmd: Command) -> None:
     """Put ``cmd`` on its lane and wake the worker.
@@ -55,11 +59,20 @@ class Admission:
         lease: Who may write the map.
         acks_on_accept: Resolve an admitted keyframe or update at once (``ack="accepted"``
             in continuous mode) instead of once the mapper stored it.
+        ingest_limit: Keyframes and graph updates queued at most (``ingest_queue_size``);
+            the queue holds ``RESERVED_INGEST_SLOTS`` more for save and reset.
     """
 
     def __init__(
-        self, lanes: Lanes, journal: Journal | None, lease: WriterLease, *, acks_on_accept: bool
+        self,
+        lanes: Lanes,
+        journal: Journal | None,
+        lease: WriterLease,
+        *,
+        acks_on_accept: bool,
+        ingest_limit: int,
     ) -> None:
+        self.ingest_limit = ingest_limit
         self.lanes = lanes
         self.journal = journal
         self.lease = lease
@@ -102,12 +115,14 @@ class Admission:
         return self.ledger.is_accepted(key) and not self.acks_on_accept
 
     def _log(self, cmd: Command) -> None:
-        """Make an ingest command durable before it is queued (caller holds the lock)."""
-        if self.journal is None or ingest_key(cmd) is None:
-            return
-        if self.lanes.ingest.full():
+        """Check the queue has room, then make an ingest command durable before it is queued
+        (caller holds the lock)."""
+        if ingest_key(cmd) is None:
+            return  # save and reset may use the reserved room
+        if self.lanes.ingest.qsize() >= self.ingest_limit:
             raise Overloaded("the ingest queue is full")
-        self.journal.append(cmd)
+        if self.journal is not None:
+            self.journal.append(cmd)
 
     def _accept(self, cmd: Command, key: tuple[str, int]) -> Future[Any]:
         """Log, queue and resolve at once (``ack="accepted"``); caller holds the lock."""

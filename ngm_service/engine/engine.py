@@ -20,7 +20,7 @@ from typing import Any
 
 from ngm_service.core.errors import DeadlineExceeded, NotReady, Overloaded
 from ngm_service.core.types import MeshResult
-from ngm_service.engine.admission import Admission, enqueue
+from ngm_service.engine.admission import RESERVED_INGEST_SLOTS, Admission, enqueue
 from ngm_service.engine.commands import (
     Command,
     IngestKeyframe,
@@ -99,7 +99,7 @@ class MappingEngine:
         self._lanes = Lanes(
             fast=queue.Queue(cfg.query_queue_size),
             slow=queue.Queue(cfg.slow_queue_size),
-            ingest=queue.Queue(cfg.ingest_queue_size),
+            ingest=queue.Queue(cfg.ingest_queue_size + RESERVED_INGEST_SLOTS),
             wake=threading.Event(),
         )
         save = self._journal.write_checkpoint if self._journal is not None else None
@@ -132,6 +132,7 @@ class MappingEngine:
             self._journal,
             WriterLease(cfg.writer_lease_s, lease_file),
             acks_on_accept=cfg.ack == "accepted" and cfg.mode == "continuous",
+            ingest_limit=cfg.ingest_queue_size,
         )
         self._periodic = (
             PeriodicSave(

@@ -16,6 +16,7 @@ import json
 import logging
 import os
 import re
+import shutil
 import struct
 import time
 from collections.abc import Mapping
@@ -111,35 +112,60 @@ def save_checkpoint(
     folder.mkdir(parents=True, exist_ok=True)
     for stale in folder.glob(_TEMP_GLOB):  # left by a crash mid-save; never a checkpoint
         stale.unlink()
-    buffer = io.BytesIO()
-    torch.save(dict(state), buffer)
-    payload = buffer.getbuffer()
     sequence = max(_sequences(folder), default=0) + 1
-    meta = {
-        "format_version": FORMAT_VERSION,
-        "sequence": sequence,
-        "schema_version": int(schema_version),
-        "config_hash": config_hash,
-        "wal_position": wal_position.to_json() if wal_position is not None else None,
-        "created_unix_s": time.time(),
-        "payload_bytes": len(payload),
-        "payload_sha256": hashlib.sha256(payload).hexdigest(),
-    }
-    head = json.dumps(meta, sort_keys=True).encode()
     final, temp = folder / f"ckpt-{sequence:06d}.ngmc", folder / f".ckpt-{sequence:06d}.tmp"
+    spool = folder / f".ckpt-{sequence:06d}.payload.tmp"
     try:
-        with open(temp, "wb") as file:
-            file.write(CHECKPOINT_MAGIC + _U32.pack(len(head)) + head)
-            file.write(payload)
-            file.flush()
-            os.fsync(file.fileno())
+        # streamed through a file, not a buffer: a map of many keyframes would otherwise
+        # need its payload twice in RAM while saving
+        with open(spool, "w+b") as raw:
+            hashed = _HashingWriter(raw)
+            torch.save(dict(state), hashed)
+            meta = {
+                "format_version": FORMAT_VERSION,
+                "sequence": sequence,
+                "schema_version": int(schema_version),
+                "config_hash": config_hash,
+                "wal_position": wal_position.to_json() if wal_position is not None else None,
+                "created_unix_s": time.time(),
+                "payload_bytes": hashed.size,
+                "payload_sha256": hashed.sha256.hexdigest(),
+            }
+            head = json.dumps(meta, sort_keys=True).encode()
+            raw.seek(0)
+            with open(temp, "wb") as file:
+                file.write(CHECKPOINT_MAGIC + _U32.pack(len(head)) + head)
+                shutil.copyfileobj(raw, file, 8 << 20)
+                file.flush()
+                os.fsync(file.fileno())
         os.replace(temp, final)
     except OSError:
         temp.unlink(missing_ok=True)  # a full disk gets its space back; older files stay
         raise
+    finally:
+        spool.unlink(missing_ok=True)
     fsync_dir(folder)
     _prune(folder, keep)
     return final
+
+
+class _HashingWriter(io.RawIOBase):
+    """A write-only file that forwards to ``raw`` and keeps the SHA-256 and size."""
+
+    def __init__(self, raw: Any) -> None:
+        self.raw = raw
+        self.sha256 = hashlib.sha256()
+        self.size = 0
+
+    def writable(self) -> bool:
+        return True
+
+    def write(self, data: Any) -> int:
+        view = memoryview(data).cast("B")
+        self.sha256.update(view)
+        self.size += len(view)
+        self.raw.write(view)
+        return len(view)
 
 
 def load_latest_checkpoint(
