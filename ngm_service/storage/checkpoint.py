@@ -25,6 +25,7 @@ from pathlib import Path, PurePath
 from typing import Any
 
 from ngm_service.core.errors import NgmServiceError
+from ngm_service.storage.data_dir import open_private, private_dir
 from ngm_service.storage.wal import Position, fsync_dir
 
 _log = logging.getLogger(__name__)
@@ -108,8 +109,7 @@ def save_checkpoint(
     """
     import torch
 
-    folder = Path(directory)
-    folder.mkdir(parents=True, exist_ok=True)
+    folder = private_dir(directory)  # 0700, files 0600: a checkpoint holds camera images
     for stale in folder.glob(_TEMP_GLOB):  # left by a crash mid-save; never a checkpoint
         stale.unlink()
     sequence = max(_sequences(folder), default=0) + 1
@@ -118,7 +118,7 @@ def save_checkpoint(
     try:
         # streamed through a file, not a buffer: a map of many keyframes would otherwise
         # need its payload twice in RAM while saving
-        with open(spool, "w+b") as raw:
+        with open_private(spool, "w+b") as raw:
             hashed = _HashingWriter(raw)
             torch.save(dict(state), hashed)
             meta = {
@@ -133,7 +133,7 @@ def save_checkpoint(
             }
             head = json.dumps(meta, sort_keys=True).encode()
             raw.seek(0)
-            with open(temp, "wb") as file:
+            with open_private(temp) as file:
                 file.write(CHECKPOINT_MAGIC + _U32.pack(len(head)) + head)
                 shutil.copyfileobj(raw, file, 8 << 20)
                 file.flush()

@@ -23,6 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from ngm_service.core.errors import Overloaded
+from ngm_service.storage.data_dir import open_private, private_dir
 
 _PREFIX = "store-"
 _LOCK = "lock"
@@ -40,8 +41,7 @@ class SpillFolder:
 
     def __init__(self, root: Path | str | None = None, max_open: int = 32) -> None:
         if root is not None:
-            root = Path(root)
-            root.mkdir(parents=True, exist_ok=True)
+            root = private_dir(root)  # 0700 (mkdtemp's folder is 0700 too), files 0600
             sweep_stale(root)
         self.path = Path(tempfile.mkdtemp(prefix=_PREFIX if root else "ngm-spill-", dir=root))
         lock_fd = os.open(self.path / _LOCK, os.O_CREAT | os.O_RDWR, 0o600)
@@ -73,7 +73,8 @@ class SpillFolder:
         self._forget_maps(kid)
         try:
             for kind, image in (("rgb", rgb), ("depth", depth_q)):
-                np.save(self._file(kid, kind), np.ascontiguousarray(image), allow_pickle=False)
+                with open_private(self._file(kid, kind)) as file:
+                    np.save(file, np.ascontiguousarray(image), allow_pickle=False)
         except OSError as exc:
             raise Overloaded(f"cannot spill keyframe {kid} to {self.path}: {exc}") from None
         size = sum(self._file(kid, k).stat().st_size for k in ("rgb", "depth"))

@@ -18,6 +18,7 @@ from collections.abc import Iterator, Sequence
 from pathlib import Path
 
 from ngm_service.core.types import GraphUpdate, Keyframe
+from ngm_service.storage.data_dir import private_dir
 from ngm_service.storage.records import (
     KIND_GRAPH,
     KIND_KEYFRAME,
@@ -84,8 +85,7 @@ class WriteAheadLog:
     def __init__(
         self, directory: Path | str, *, segment_max_bytes: int = 64 << 20, compress_workers: int = 1
     ) -> None:
-        self.directory = Path(directory)
-        self.directory.mkdir(parents=True, exist_ok=True)
+        self.directory = private_dir(directory)  # 0700; segments are 0600 (camera images)
         self.segment_max_bytes = segment_max_bytes
         self.last_replay: ReplayReport | None = None
         self._lock = threading.Lock()
@@ -166,7 +166,7 @@ class WriteAheadLog:
     def _take_lock(self) -> None:
         if self._lock_fd is not None:
             return
-        fd = os.open(self.directory / "wal.lock", os.O_RDWR | os.O_CREAT, 0o644)
+        fd = os.open(self.directory / "wal.lock", os.O_RDWR | os.O_CREAT, 0o600)
         try:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except OSError as exc:
