@@ -174,7 +174,8 @@ def request(
         if identity is not None and expected is not None:
             identity.forget(expected)  # restarted with a new session id? discover again
         others = f" (refused {refused} replies of other sessions)" if refused else ""
-        raise NgmUnavailable(f"{key}: no service answered{others}")
+        hint = "" if expected is None else " (gone, or the router's access control denies it)"
+        raise NgmUnavailable(f"{key}: no service answered{hint}{others}")
     if reply.ok is not None:
         return reply.ok.payload.to_bytes()
     err = reply.err

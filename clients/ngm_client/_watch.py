@@ -46,9 +46,12 @@ class WatchCalls:
         within milliseconds) or when this client loses its router; ``True`` again when it is
         back (a restarted service, a reconnected router, a healed link). Repeated reports of
         the same state are dropped. A frozen link is only noticed after the Zenoh lease
-        (about 10 s). Returns once the current state is known (a liveliness query, at most
-        1 s). The callback runs on a Zenoh thread: keep it short, do not call the service
-        from it.
+        (about 10 s). The first call, with the state now (a liveliness query, at most 1 s),
+        is made before this returns, on the caller's thread; later ones run on a Zenoh
+        thread: keep the callback short, do not call the service from it. Watch once per
+        client and keep the handle: a second watcher declared on the same session within
+        about a second after the service stopped was seen to get a stale "up" from Zenoh's
+        liveliness history (eclipse-zenoh 1.10.2), never followed by "gone".
 
         Args:
             callback: Called with True (up) or False (gone).
