@@ -47,6 +47,7 @@ N_KEYFRAMES = 40
 GRAPH_EVERY = 5
 FAULT_AFTER = 12  # acknowledged keyframes before the fault hits (not next to a graph update)
 PARTITION_S = 10.0
+REPLIES_LOST_S = 0.5  # the partition's first part: requests get through, replies do not
 START_TIMEOUT_S = 60.0
 CONFIG = {
     "device": "cpu",
@@ -117,6 +118,8 @@ class Proxy:
 
     While cut, every forwarded connection is closed and new ones are accepted and closed at
     once (the peer sees its link break and its reconnects fail); ``heal`` forwards again.
+    ``cut(replies_lost_s=t)`` first stops forwarding towards the client for ``t`` seconds
+    (requests still reach the service, their replies are lost), then cuts.
     """
 
     def __init__(self, target_port: int) -> None:
@@ -129,6 +132,7 @@ class Proxy:
         self._lock = threading.Lock()
         self._open: list[socket.socket] = []
         self._cut = threading.Event()
+        self._mute = threading.Event()  # drop what flows towards the client
         self._stop = threading.Event()
         self._threads = [threading.Thread(target=self._accept, daemon=True)]
         self._threads[0].start()
@@ -154,26 +158,31 @@ class Proxy:
             upstream.settimeout(None)
             with self._lock:
                 self._open += [conn, upstream]
-            for src, dst in ((conn, upstream), (upstream, conn)):
-                t = threading.Thread(target=self._pump, args=(src, dst), daemon=True)
+            for src, dst, back in ((conn, upstream, False), (upstream, conn, True)):
+                t = threading.Thread(target=self._pump, args=(src, dst, back), daemon=True)
                 t.start()
                 self._threads.append(t)
 
-    def _pump(self, src: socket.socket, dst: socket.socket) -> None:
+    def _pump(self, src: socket.socket, dst: socket.socket, back: bool) -> None:
         try:
             while data := src.recv(1 << 16):
-                dst.sendall(data)
+                if not (back and self._mute.is_set()):
+                    dst.sendall(data)
         except OSError:
             pass
         finally:
             _close(src, dst)
 
-    def cut(self) -> None:
+    def cut(self, replies_lost_s: float = 0.0) -> None:
+        if replies_lost_s > 0:
+            self._mute.set()
+            time.sleep(replies_lost_s)
         self._cut.set()
         with self._lock:
             links, self._open = self._open, []
         self.cut_links += len(links) // 2
         _close(*links)
+        self._mute.clear()
 
     def heal(self) -> None:
         self._cut.clear()
@@ -477,8 +486,8 @@ def test_partition_10s_mid_ingest_every_failure_reported(
         thread = fe.start()
         fe.wait_acked(FAULT_AFTER)
         t_cut, in_flight = time.monotonic(), fe.current
-        proxy.cut()
-        time.sleep(PARTITION_S)
+        proxy.cut(replies_lost_s=REPLIES_LOST_S)  # the call in flight is stored, unacknowledged
+        time.sleep(PARTITION_S - REPLIES_LOST_S)
         proxy.heal()
         fault = (t_cut, time.monotonic(), in_flight)
         if budget_s < PARTITION_S:
@@ -489,16 +498,11 @@ def test_partition_10s_mid_ingest_every_failure_reported(
             stored = logged(data_dir).keyframes
             assert set(range(fe.n)) - set(stored) <= set(fe.failed)  # nothing lost unreported
         name = f"partition {PARTITION_S:.0f} s, budget {budget_s:.0f} s"
-        _finish(
-            name,
-            fe,
-            thread,
-            watch,
-            data_dir,
-            fault,
-            links_cut=proxy.cut_links,
-            reconnects_refused=proxy.refused,
-        )
+        extra = {"links_cut": proxy.cut_links, "reconnects_refused": proxy.refused}
+        numbers = _finish(name, fe, thread, watch, data_dir, fault, **extra)
+        # the call in flight reached the log but not its ack: resent, it is a duplicate
+        lost_ack = "failed_but_logged" if budget_s < PARTITION_S else "acked_duplicate"
+        assert numbers[lost_ack] >= 1, numbers
     finally:
         ngm.close()
         proxy.close()
@@ -521,3 +525,28 @@ def test_ingest_retry_budget_bounds_the_resends_by_time(zrouter: str) -> None:
         with pytest.raises(NgmUnavailable) as info:
             ngm.add_keyframe(*args, K, np.eye(4))
     assert info.value.details["attempts"] == 2 and time.monotonic() - t0 < 2.0
+
+
+def test_watch_service_reports_absent_up_and_gone(zrouter: str, make_service: Any) -> None:
+    """The state now (no service: False), then a start (True) and a clean stop (False)."""
+    with NgmClient.connect(zrouter) as ngm:
+        events: list[bool] = []
+        handle = ngm.watch_service(events.append)
+        assert events == [False]
+        svc = make_service()
+        ngm.wait_until_ready(30.0)
+        deadline = time.monotonic() + 5
+        while events != [False, True]:
+            assert time.monotonic() < deadline, events
+            time.sleep(0.01)
+        svc.close()
+        while events != [False, True, False]:
+            assert time.monotonic() < deadline + 5, events
+            time.sleep(0.01)
+        handle.undeclare()
+    # a fresh client (a second watcher on the same session just after the stop may be handed
+    # a stale token by Zenoh's history: see watch_service)
+    with NgmClient.connect(zrouter) as other:
+        late: list[bool] = []
+        other.watch_service(late.append).undeclare()
+        assert late == [False]
