@@ -71,6 +71,10 @@ def start_service(settings: NgmSettings, *, session: Any = None) -> RunningServi
 
     Returns:
         The running service.
+
+    Raises:
+        InsecureListenError: An embedded router would listen beyond loopback without
+            authentication and ``transport.auth.insecure`` is not set (nothing was started).
     """
     import torch
 
@@ -80,9 +84,13 @@ def start_service(settings: NgmSettings, *, session: Any = None) -> RunningServi
     from ngm_service.queries.mesh import mesh_to_bytes
     from ngm_service.storage.checkpoint import config_hash
     from ngm_service.transport.handlers import ServiceInfo
+    from ngm_service.transport.security import refuse_unauthenticated
     from ngm_service.transport.server import NgmServer
     from ngm_service.transport.session import bound_locators, open_service_session
 
+    tc = settings.transport
+    if session is None and tc.mode == "router":  # before the engine recovers a large log
+        refuse_unauthenticated(tc.listen, tc.auth, tc.tls)
     if settings.torch_threads:
         torch.set_num_threads(settings.torch_threads)
     device = choose_device(settings.device)
@@ -100,7 +108,6 @@ def start_service(settings: NgmSettings, *, session: Any = None) -> RunningServi
     )
     engine.recover()
     engine.start()
-    tc = settings.transport
     owns = session is None
     try:
         session = open_service_session(tc) if session is None else session
@@ -125,7 +132,15 @@ def start_service(settings: NgmSettings, *, session: Any = None) -> RunningServi
 
 
 def apply_serve_args(args: argparse.Namespace, settings: NgmSettings) -> NgmSettings:
-    """Fold the ``serve`` command-line options into the settings."""
+    """Fold the ``serve`` command-line options into the settings.
+
+    Raises:
+        SettingsError: The options make the transport settings invalid (secrets masked).
+    """
+    from pydantic import ValidationError
+
+    from ngm_service.config import SettingsError, describe_validation_error
+
     transport: dict[str, Any] = {}
     if getattr(args, "map_id", None):
         transport["map_id"] = args.map_id
@@ -133,11 +148,17 @@ def apply_serve_args(args: argparse.Namespace, settings: NgmSettings) -> NgmSett
         transport.update(mode="client", connect=list(args.connect))
     if getattr(args, "listen", None):
         transport["listen"] = list(args.listen)
+    if getattr(args, "insecure", False):
+        auth = settings.transport.auth
+        transport["auth"] = {**(auth.model_dump() if auth else {}), "insecure": True}
     update: dict[str, Any] = {}
     if transport:
-        update["transport"] = settings.transport.model_validate(
-            {**settings.transport.model_dump(), **transport}
-        )
+        try:
+            update["transport"] = settings.transport.model_validate(
+                {**settings.transport.model_dump(), **transport}
+            )
+        except ValidationError as exc:
+            raise SettingsError(describe_validation_error(exc, ("transport",))) from None
     if getattr(args, "data_dir", None):
         update["storage"] = settings.storage.model_copy(update={"data_dir": Path(args.data_dir)})
     if getattr(args, "mode", None):
@@ -169,6 +190,7 @@ def serve(args: argparse.Namespace, settings: NgmSettings) -> int:
     import zenoh
 
     from ngm_service.storage.data_dir import DataDirError, check_data_dir
+    from ngm_service.transport.security import InsecureListenError
 
     if settings.storage.data_dir is not None:
         try:
@@ -178,6 +200,9 @@ def serve(args: argparse.Namespace, settings: NgmSettings) -> int:
             return 2
     try:
         service = start_service(settings)
+    except InsecureListenError as exc:
+        print(f"ngm-service serve: {exc}", file=sys.stderr)
+        return 2
     except (RuntimeError, ValueError, zenoh.ZError) as exc:
         logger.error("cannot start: %s", exc)
         return 1

@@ -39,6 +39,12 @@ def _parser() -> argparse.ArgumentParser:
     serve.add_argument("--map-id", default=None, help="map id (keys under ngm/<map-id>/)")
     serve.add_argument("--data-dir", default=None, help="directory for the log and checkpoints")
     serve.add_argument("--mode", choices=["continuous", "lockstep"], default=None)
+    serve.add_argument(
+        "--insecure",
+        action="store_true",
+        help="listen beyond loopback without authentication all the same (anyone who reaches "
+        "the port may reset the map; transport.auth.insecure; docs/deployment.md)",
+    )
 
     demo = sub.add_parser("demo", help="end-to-end demo on a synthetic multi-room loop")
     _add_settings_args(demo)

@@ -13,7 +13,9 @@ from typing import Any, Literal
 import yaml
 from pydantic import Field, ValidationError
 from pydantic_settings import BaseSettings, PydanticBaseSettingsSource, SettingsConfigDict
+from pydantic_settings import SettingsError as SourceError
 
+from ngm_service.core.redact import redact
 from ngm_service.engine.config import EngineConfig
 from ngm_service.map.config import MapConfig
 from ngm_service.queries.config import QueryConfig
@@ -96,8 +98,10 @@ def read_settings_yaml(path: Path) -> dict[str, Any]:
     """
     try:
         data = yaml.safe_load(path.read_text()) or {}
-    except (OSError, yaml.YAMLError) as exc:
+    except OSError as exc:
         raise SettingsError(f"cannot read settings file {path}: {exc}") from None
+    except yaml.YAMLError as exc:
+        raise SettingsError(f"cannot read settings file {path}: {_yaml_reason(exc)}") from None
     if not isinstance(data, dict):
         raise SettingsError(f"settings file {path} must hold a mapping, got {type(data).__name__}")
     return data
@@ -147,17 +151,42 @@ def load_settings(
     try:
         return NgmSettings(**overrides)
     except ValidationError as exc:
-        raise SettingsError(_describe(exc)) from None
+        raise SettingsError(describe_validation_error(exc)) from None
+    except SourceError as exc:  # e.g. an NGM_* variable that is not valid JSON
+        cause = exc.__cause__
+        why = f": {cause.msg} at char {cause.pos}" if hasattr(cause, "pos") else ""
+        raise SettingsError(f"invalid settings: {exc}{why}") from None
     finally:
         _FileSource.data = {}
 
 
-def _describe(exc: ValidationError) -> str:
-    lines = [
-        f"{'.'.join(str(p) for p in err['loc'])}: {err['msg']} (got {err.get('input')!r})"
-        for err in exc.errors()
-    ]
+def describe_validation_error(exc: ValidationError, prefix: tuple[str, ...] = ()) -> str:
+    """One line per error: the field, why, and what was given, secrets masked.
+
+    pydantic's own text quotes each raw input (``input_value=``), which for an ``auth``
+    section holds the password; here every input goes through `ngm_service.core.redact`.
+
+    Args:
+        exc: The error.
+        prefix: Where the validated model sits in the settings (e.g. ``("transport",)``).
+    """
+    lines = []
+    for err in exc.errors(include_url=False):
+        loc = (*prefix, *err["loc"])
+        got = redact(err.get("input"), loc)
+        lines.append(f"{'.'.join(str(p) for p in loc)}: {err['msg']} (got {got!r})")
     return "invalid settings:\n  " + "\n  ".join(lines)
+
+
+def _yaml_reason(exc: yaml.YAMLError) -> str:
+    """The parser's reason and position, without its snippet of the line (it may hold a
+    password)."""
+    if isinstance(exc, yaml.MarkedYAMLError):
+        mark = exc.problem_mark or exc.context_mark
+        where = f" at line {mark.line + 1}, column {mark.column + 1}" if mark else ""
+        what = exc.problem or exc.context or "not valid YAML"
+        return f"not valid YAML ({what}{where})"
+    return "not valid YAML"
 
 
 def settings_as_yaml(settings: NgmSettings) -> str:

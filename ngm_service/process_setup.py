@@ -10,10 +10,14 @@ import sys
 
 
 def setup_logging(level: str) -> None:
-    """Log at ``level`` to stderr, one line per record with time, level and logger name."""
+    """Log at ``level`` to stderr, one line per record with time, level and logger name; the
+    secrets the process holds (the auth password) are masked in every record."""
+    from ngm_service.core.redact import install_log_filter
+
     logging.basicConfig(
         level=level, stream=sys.stderr, format="%(asctime)s %(levelname)s %(name)s: %(message)s"
     )
+    install_log_filter()
 
 
 def tune_allocator() -> None:
