@@ -317,7 +317,7 @@ class NgmClient(IngestCalls, WatchCalls):
     # ---- admin -----------------------------------------------------------------------
 
     def save(self, timeout_s: float | None = None) -> Ack:
-        """Ask the service to write a checkpoint to its data dir (``Ack.detail`` = path)."""
+        """Ask the service to write a checkpoint to its data dir (``Ack.detail``: its file name)."""
         data = self._request(self.keys.save, AdminRequest(), timeout_s, zt.PRIORITY_BULK)
         return zt.decode_reply(data, Ack, self.keys.save)
 

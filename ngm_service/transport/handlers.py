@@ -11,6 +11,7 @@ import threading
 import time
 from collections import deque
 from dataclasses import dataclass, field
+from pathlib import PurePath
 from typing import Any
 
 from ngm_schemas import (
@@ -160,10 +161,13 @@ class Handlers:
         return encode(convert.status_to_wire(st, **facts))
 
     def save(self, payload: bytes) -> bytes:
-        """``AdminRequest`` -> ``Ack`` with the checkpoint path in ``detail``."""
+        """``AdminRequest`` -> ``Ack`` with the checkpoint's file name in ``detail`` (e.g.
+        ``ckpt-000003.ngmc``; not its path: a client has no business knowing the host's
+        folders)."""
         decode(payload, AdminRequest, allow_empty=True)
         path = self.engine.call(SaveMap(), self.info.ingest_timeout_s)
-        return encode(convert.ack("save", self.engine.map_version, detail=str(path)))
+        name = PurePath(str(path)).name
+        return encode(convert.ack("save", self.engine.map_version, detail=name))
 
     def reset(self, payload: bytes) -> bytes:
         """``AdminRequest`` -> ``Ack`` once the map is empty."""

@@ -130,7 +130,8 @@ def test_save_writes_a_checkpoint_with_a_data_dir(
         _send(ngm, frames[0], 0)
         ack = ngm.save()
     assert ack.kind == "save" and ack.detail.endswith(".ngmc")
-    assert list((tmp_path / "checkpoints").glob("*.ngmc"))
+    assert "/" not in ack.detail, "the reply names the file, never a host path"
+    assert (tmp_path / "checkpoints" / ack.detail).is_file()
 
 
 def test_client_started_before_the_service_waits_and_connects(make_service, zrouter: str) -> None:

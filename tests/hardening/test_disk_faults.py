@@ -93,7 +93,7 @@ def test_enospc_refuses_keyframes_and_saves_then_resumes(
     for kid in range(3):
         assert not _send(client, kid, frames).duplicate
     _until(lambda: client.status().keyframes == 3)
-    first_checkpoint = Path(client.save().detail)
+    first_checkpoint = data / "checkpoints" / client.save().detail  # a name, not a path
     probe = np.array([[0.0, 0.0, 1.0], [0.5, 0.2, 2.0]], np.float32)
 
     with full_disk(data, monkeypatch) as refused:
