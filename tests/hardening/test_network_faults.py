@@ -14,9 +14,12 @@ hits. Afterwards:
 - resending every keyframe afterwards gets only duplicates (the live service agrees);
 - the client's ``watch_service`` saw the service go and come back.
 
-Each test prints what it measured (outage, time to the first ack after it, the longest call,
-acks, duplicates, failures). The bar: ``pytest -k "partition or router_restart or
-service_restart"``.
+The partition starts by losing replies for 0.5 s (the request in flight is logged, its ack
+lost), so a resend answered ``duplicate`` (30 s budget) or a raised call that was logged (3 s
+budget) is asserted, not left to chance. Each test prints what it measured (how long the
+fault lasted, the call in flight, the first ack after it, when liveliness saw it, the longest
+front-end step, acks, duplicates, failures). The bar: ``pytest -k "partition or router_restart
+or service_restart"``.
 """
 
 from __future__ import annotations
