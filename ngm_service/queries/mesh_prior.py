@@ -51,6 +51,10 @@ def prior_surface_blocks(
     ids = field_ids.to(bank.prior.device).long()
     if ids.numel() == 0:
         return np.empty((0, 3), np.int64), None, grid.cells
+    if bounds is not None:  # fields that cannot reach the box need no cells at all
+        ids = _fields_near(bank, ids, bounds, surface_reach_m(bank))
+        if ids.numel() == 0:
+            return np.empty((0, 3), np.int64), None, grid.cells
     marked = _marked_cells(bank, grid, ids)
     if marked is None:
         blocks, masks, sub = _near_blocks(bank, grid, ids), None, grid.cells
@@ -64,23 +68,71 @@ def prior_surface_blocks(
     return blocks.astype(np.int64), masks, sub
 
 
-def _marked_cells(bank: Any, grid: mb.Grid, ids: torch.Tensor):
+def _fields_near(bank: Any, ids: torch.Tensor, bounds: np.ndarray, reach: float) -> torch.Tensor:
+    """The fields of ``ids`` whose cube (with ``reach``) meets the world box ``bounds``."""
+    centers = bank.centers_W()[ids].double().cpu().numpy()
+    span = float(bank.radius_m) * np.sqrt(3.0) + reach
+    keep = np.all(centers + span >= bounds[0], 1) & np.all(centers - span <= bounds[1], 1)
+    return ids[torch.from_numpy(keep).to(ids.device)]
+
+
+def _block_range(bank: Any, grid: mb.Grid, ids: torch.Tensor) -> tuple[np.ndarray, np.ndarray]:
+    """The first and last block (per axis) the fields ``ids`` may mark."""
+    centers = bank.centers_W()[ids].double().cpu().numpy()
+    span = float(bank.radius_m) * np.sqrt(3.0) + surface_reach_m(bank)  # a rotated corner
+    lo_b = np.floor((centers.min(0) - span) / grid.block_m).astype(np.int64)
+    hi_b = np.floor((centers.max(0) + span) / grid.block_m).astype(np.int64)
+    return lo_b, hi_b
+
+
+def _marked_cells(bank: Any, grid: mb.Grid, ids: torch.Tensor, sub: int | None = None):
     """(blocks, cell masks, voxels per cell) by ``numba_surface.mark_surface_cells``; None
-    where the kernels do not serve (not on CPU, numba missing or failed)."""
+    where the kernels do not serve (not on CPU, numba missing or failed).
+
+    The cells are marked on a dense grid over the fields' blocks: coarser cells when it would
+    exceed ``MAX_CELLS``, and fields far apart (a map spread over kilometres) in groups, each
+    with its own grid."""
     from ngm_service.map import cpu_kernels
 
     if bank.device.type != "cpu" or cpu_kernels.ready() is None:
         return None
-    from ngm_service.map import numba_surface
+    lo_b, hi_b = _block_range(bank, grid, ids)
+    if sub is None:
+        sub = CELL_VOXELS if grid.cells % CELL_VOXELS == 0 else grid.cells
+        while _cells(lo_b, hi_b, grid.cells // sub) > MAX_CELLS and sub < grid.cells:
+            sub = next(s for s in range(sub + 1, grid.cells + 1) if grid.cells % s == 0)
+    if _cells(lo_b, hi_b, grid.cells // sub) > MAX_CELLS and ids.numel() > 1:
+        return _marked_in_halves(bank, grid, ids, sub)
+    return _mark(bank, grid, ids, sub, lo_b, hi_b)
+
+
+def _cells(lo_b: np.ndarray, hi_b: np.ndarray, nc: int) -> int:
+    return int(np.prod((hi_b - lo_b + 1).astype(np.float64))) * nc**3
+
+
+def _marked_in_halves(bank: Any, grid: mb.Grid, ids: torch.Tensor, sub: int):
+    """``_marked_cells`` of the two halves of ``ids`` split along their longest axis, merged
+    (a block both halves mark gets the union of their cells)."""
+    centers = bank.centers_W()[ids].double().cpu().numpy()
+    axis = int(np.argmax(np.ptp(centers, axis=0)))
+    order = torch.from_numpy(np.argsort(centers[:, axis], kind="stable")).to(ids.device)
+    half = ids.numel() // 2
+    parts = [_marked_cells(bank, grid, ids[order[:half]], sub),
+             _marked_cells(bank, grid, ids[order[half:]], sub)]  # fmt: skip
+    if any(p is None for p in parts):
+        return None
+    blocks = np.concatenate([p[0] for p in parts])
+    masks = np.concatenate([p[1] for p in parts])
+    uniq, inverse = np.unique(blocks, axis=0, return_inverse=True)
+    merged = np.zeros((len(uniq), *masks.shape[1:]), masks.dtype)
+    np.maximum.at(merged, inverse.reshape(-1), masks)
+    return uniq.astype(np.int64), merged, sub
+
+
+def _mark(bank: Any, grid: mb.Grid, ids: torch.Tensor, sub: int, lo_b: Any, hi_b: Any):
+    from ngm_service.map import cpu_kernels, numba_surface
 
     prior, reach = bank.prior, surface_reach_m(bank)
-    sub = CELL_VOXELS if grid.cells % CELL_VOXELS == 0 else grid.cells
-    centers = bank.centers_W()[ids].double().cpu().numpy()
-    span = float(bank.radius_m) * np.sqrt(3.0) + reach  # a rotated cube's corner
-    lo_b = np.floor((centers.min(0) - span) / grid.block_m).astype(np.int64)
-    hi_b = np.floor((centers.max(0) + span) / grid.block_m).astype(np.int64)
-    while int(np.prod(hi_b - lo_b + 1)) * (grid.cells // sub) ** 3 > MAX_CELLS and sub < grid.cells:
-        sub = next(s for s in range(sub + 1, grid.cells + 1) if grid.cells % s == 0)
     nc = grid.cells // sub
     extent = (hi_b - lo_b + 1) * nc
     out = np.zeros(int(np.prod(extent)), np.uint8)
@@ -117,12 +169,8 @@ def _near_blocks(bank: Any, grid: mb.Grid, ids: torch.Tensor) -> np.ndarray:
     d = surface_reach_m(bank)
     corners = np.array([[a, b, c] for a in (-d, d) for b in (-d, d) for c in (-d, d)])
     keys = np.floor((p_W[:, None, :] + corners[None]) / grid.block_m).astype(np.int64)
-    keys = keys.reshape(-1, 3)
-    lo = keys.min(0)
-    extent = keys.max(0) - lo + 1
-    occupied = np.zeros(int(np.prod(extent)), bool)
-    occupied[mb.encode(keys, lo, extent)] = True
-    return np.stack(np.unravel_index(np.flatnonzero(occupied), tuple(extent)), 1) + lo
+    # unique rows, x-major sorted; no dense grid over the map's extent (kilometres apart)
+    return np.unique(keys.reshape(-1, 3), axis=0)
 
 
 def prior_block_volumes(

@@ -22,6 +22,7 @@ from .errors import ErrorCode, ErrorReply, SchemaError, UnsupportedVersionError
 from .ingest import (
     MAX_GRAPH_EDGES,
     MAX_GRAPH_POSES,
+    MAX_IMAGE_PIXELS,
     MAX_IMAGE_SIDE,
     WRITER_ID_PATTERN,
     FrameMsg,
@@ -34,6 +35,7 @@ from .keys import DEFAULT_MAP_ID, MAP_ID_PATTERN, MapId, MapKeys, validate_map_i
 from .messages import MESSAGES
 from .pose import (
     LAST_ROW_TOL,
+    MAX_TRANSLATION_M,
     ROTATION_TOL,
     Pose4x4,
     orthonormalize_pose,
@@ -62,6 +64,7 @@ __all__ = [
     "MAX_ARRAY_BYTES",
     "MAX_GRAPH_EDGES",
     "MAX_GRAPH_POSES",
+    "MAX_IMAGE_PIXELS",
     "MAX_IMAGE_SIDE",
     "MAX_INTRINSICS_SIDE",
     "MAX_LIST_LEN",
@@ -71,6 +74,7 @@ __all__ = [
     "MAX_QUERY_POINTS",
     "MAX_RENDER_SIDE",
     "MAX_STR_LEN",
+    "MAX_TRANSLATION_M",
     "MESSAGES",
     "ROTATION_TOL",
     "SCHEMA_VERSION",

@@ -17,8 +17,8 @@ FiniteFloat = Annotated[float, Field(allow_inf_nan=False)]
 NonNegFloat = Annotated[float, Field(ge=0.0, allow_inf_nan=False)]
 """A finite float ≥ 0."""
 
-NonNegInt = Annotated[int, Field(ge=0)]
-"""An integer ≥ 0 (ids, counters, versions)."""
+NonNegInt = Annotated[int, Field(ge=0, le=2**63 - 1)]
+"""An integer ≥ 0 that fits a signed 64-bit integer (ids, counters, versions)."""
 
 
 class WireModel(BaseModel):

@@ -15,6 +15,7 @@ from .pose import Pose4x4
 __all__ = [
     "MAX_GRAPH_EDGES",
     "MAX_GRAPH_POSES",
+    "MAX_IMAGE_PIXELS",
     "MAX_IMAGE_SIDE",
     "WRITER_ID_PATTERN",
     "FrameMsg",
@@ -32,6 +33,10 @@ WriterId = Annotated[str, Field(pattern=WRITER_ID_PATTERN)]
 
 MAX_IMAGE_SIDE = 4096
 """Largest keyframe width or height, pixels."""
+
+MAX_IMAGE_PIXELS = 4096 * 3072
+"""Most pixels of a keyframe (12.6 MP; 4K UHD is 8.3 MP): with float32 depth the largest
+keyframe is then 84 MiB, which bounds the message size a service's router accepts."""
 
 MAX_GRAPH_POSES = 100_000
 """Most poses (and most removed ids) in one graph update."""
@@ -83,6 +88,10 @@ class KeyframeMsg(WireMessage):
         H, W = self.rgb.shape[0], self.rgb.shape[1]
         if H > MAX_IMAGE_SIDE or W > MAX_IMAGE_SIDE:
             raise field_error("rgb", f"image {W}x{H} exceeds {MAX_IMAGE_SIDE}x{MAX_IMAGE_SIDE}")
+        if H * W > MAX_IMAGE_PIXELS:
+            raise field_error(
+                "rgb", f"image {W}x{H} has more than {MAX_IMAGE_PIXELS} pixels (4096x3072)"
+            )
         K = self.intrinsics
         if (K.height, K.width) != (H, W):
             raise field_error(

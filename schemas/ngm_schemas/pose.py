@@ -20,6 +20,7 @@ from ._base import value_error
 
 __all__ = [
     "LAST_ROW_TOL",
+    "MAX_TRANSLATION_M",
     "ROTATION_TOL",
     "Pose4x4",
     "orthonormalize_pose",
@@ -30,6 +31,10 @@ __all__ = [
 
 LAST_ROW_TOL = 1e-6
 """Largest deviation of the last row from ``[0, 0, 0, 1]``."""
+
+MAX_TRANSLATION_M = 1e5
+"""Largest translation of a pose along any axis, metres (100 km): a map's frame is local; a
+pose further out is a unit or frame bug (and would overflow the map's integer grids)."""
 
 ROTATION_TOL = 1e-2
 """Largest orthonormality error ``||RᵀR − I||∞`` (largest absolute entry, see
@@ -99,6 +104,11 @@ def _check_rigid(rows: list[list[float]], info: ValidationInfo) -> list[list[flo
     T = np.asarray(rows, dtype=np.float64)
     if not np.isfinite(T).all():
         raise value_error("pose contains non-finite values")
+    if np.abs(T[:3, 3]).max() > MAX_TRANSLATION_M:
+        raise value_error(
+            f"translation {T[:3, 3].tolist()} m is beyond ±{MAX_TRANSLATION_M:g} m of the "
+            "map's origin (a local frame is expected)"
+        )
     if np.abs(T[3] - (0.0, 0.0, 0.0, 1.0)).max() > LAST_ROW_TOL:
         raise value_error(f"last row must be [0, 0, 0, 1], got {rows[3]}")
     err = rotation_error(T)
@@ -125,8 +135,9 @@ Pose4x4 = Annotated[
 ]
 """A rigid 4x4 homogeneous transform as nested lists (rows), e.g. ``T_W_C``.
 
-Rules: finite; last row ``[0, 0, 0, 1]`` within ``LAST_ROW_TOL``; rotation orthonormal within
-``ROTATION_TOL`` (1e-2, measured by :func:`rotation_error`); ``det(R) > 0``. A 4x4 numpy
+Rules: finite; translation within ``MAX_TRANSLATION_M``; last row ``[0, 0, 0, 1]`` within
+``LAST_ROW_TOL``; rotation orthonormal within ``ROTATION_TOL`` (1e-2, measured by
+:func:`rotation_error`); ``det(R) > 0``. A 4x4 numpy
 array is accepted as input. The value is kept as sent: receivers re-orthonormalise it with
 :func:`orthonormalize_pose` before use. A refusal names the field, the measured error and the
 tolerance (and the keyframe id when the model has a ``keyframe_id`` field before the pose).

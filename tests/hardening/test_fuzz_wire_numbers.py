@@ -29,8 +29,11 @@ Refusals come at once (``REFUSAL_S``); a keyframe of another, self-consistent si
 not acked. After the fuzz status answers, training iterations still advance (the worker is not
 stalled) and an SDF query answers within 2 s.
 
-The cases in ``DEFECTS`` are service defects this fuzz found; they are left out of the sweep and
-each is reproduced once by ``test_fuzz_wire_known_defect`` (``xfail(strict=True)``).
+Defects it found, now fixed: a keyframe 1e30 m away and a keyframe id of 2**63 were acked,
+then failed in the mapper (never stored): the schema now bounds translations (100 km) and
+integers (int64); keyframes 1e7 m apart made every mesh request INTERNAL (a dense grid over
+the whole map): ``test_fuzz_wire_far_keyframes_mesh`` keeps the most spread map the schema
+allows meshable.
 """
 
 from __future__ import annotations
@@ -111,31 +114,6 @@ REPLY_TYPES: dict[str, type[Any]] = {
 
 Leaf = tuple[Any, ...]
 
-# -- defects found (issue them; until fixed they are out of the sweep, xfail below) ------------
-
-FAR_CAST = (
-    "a keyframe 1e30 m away (T_W_C[i][3] = 1e30, finite: a valid rigid pose to the schema) is "
-    "acked, then the mapper fails on it ('invalid value encountered in cast', "
-    "map/instantiation.grid_cells casts floor(1e30 / cell) to int64; a RuntimeWarning raised "
-    "under filterwarnings=error, garbage cells without it): acked, never stored"
-)
-ID_INT64 = (
-    "a keyframe_id >= 2**63 (valid NonNegInt) is acked, then the mapper fails on it "
-    "('Overflow when unpacking long long'): acked, never stored; its id then counts as known "
-    "to graph updates"
-)
-MESH_SPAN = (
-    "with keyframes stored 1e7 m apart on two axes (T_W_C[0][3] = 1e7 and T_W_C[1][3] = 1e7, "
-    "both acked and stored), every mesh request answers INTERNAL (MemoryError: Unable to "
-    "allocate ... TiB in queries/mesh_prior._marked_cells, whose grid spans every meshable "
-    "field whatever the requested bounds)"
-)
-DEFECTS: dict[tuple[str, Leaf, Any], str] = {
-    **{("keyframe", ("T_W_C", i, 3), 1e30): FAR_CAST for i in range(3)},
-    **{("keyframe", ("T_W_C", i, 3), 10**7): MESH_SPAN for i in range(3)},
-    **{("keyframe", ("keyframe_id",), v): ID_INT64 for v in INT_EXTRA},
-}
-
 
 @dataclass
 class Case:
@@ -153,10 +131,6 @@ class Case:
     @property
     def label(self) -> str:
         return f"{self.base}:{'.'.join(str(p) for p in self.path)}={self.value!r}"
-
-    @property
-    def defect(self) -> str | None:
-        return DEFECTS.get((self.endpoint, self.path, self.value))
 
 
 # -- the valid messages -----------------------------------------------------------------------
@@ -488,11 +462,10 @@ def test_fuzz_wire_numeric_fields(seeded: Any, zclient: Any, frames: list[Any]) 
     for name, msg in bases.items():
         assert expected_code(ENDPOINT.get(name, name), _pack(msg)) is None, f"{name} invalid"
     cases = _cases(bases)
-    sweep = [c for c in cases if c.defect is None]
     oracle = Oracle(zclient(), MapKeys(svc.settings.transport.map_id))
     kid, seq = 1000, 1
     settled = stored = None
-    for case in sweep:
+    for case in cases:
         if settled is None and case.base not in INGEST:
             for step in (2, 4):  # another image size, consistent in itself: refused, not acked
                 kid += 1
@@ -524,7 +497,7 @@ def test_fuzz_wire_numeric_fields(seeded: Any, zclient: Any, frames: list[Any]) 
     codes = ", ".join(f"{k} {v}" for k, v in sorted(oracle.by_code.items()))
     print(
         f"\nwire numeric fuzz: {oracle.sent} requests ({len(cases)} cases, "
-        f"{len(cases) - len(sweep)} known defects left out, {oracle.busy_retries} BUSY retries) "
+        f"{oracle.busy_retries} BUSY retries) "
         f"in {fuzz_s:.1f} s; "
         f"replies: {codes}; max latency {oracle.max_latency:.2f} s; keyframes acked "
         f"{oracle.stored_expected}, stored {stored}; sdf after {sdf_s:.2f} s"
@@ -540,27 +513,14 @@ def _sdf_points(bases: dict[str, dict[str, Any]]) -> np.ndarray:
     return np.frombuffer(spec["data"], np.float32).reshape(spec["shape"])
 
 
-def _defect_param(label: str, reason: str, *leaves: tuple[Leaf, Any]) -> Any:
-    return pytest.param(leaves, id=label, marks=pytest.mark.xfail(strict=True, reason=reason))
-
-
 @pytest.mark.parametrize(
     "leaves",
-    [
-        _defect_param("far_keyframe_1e30", FAR_CAST, (("T_W_C", 0, 3), 1e30)),
-        _defect_param("keyframe_id_2**63", ID_INT64, (("keyframe_id",), 2**63)),
-        _defect_param(
-            "mesh_after_far_keyframes",
-            MESH_SPAN,
-            (("T_W_C", 0, 3), 10**7),
-            (("T_W_C", 1, 3), 10**7),
-        ),
-    ],
+    [pytest.param(((("T_W_C", 0, 3), 1e5), (("T_W_C", 1, 3), 1e5)), id="100km_apart")],
 )
-def test_fuzz_wire_known_defect(
+def test_fuzz_wire_far_keyframes_mesh(
     seeded: Any, zclient: Any, frames: list[Any], leaves: tuple[tuple[Leaf, Any], ...]
 ) -> None:
-    """The sweep's oracle on the cases it leaves out: these keyframes (each acked) are stored,
+    """The cases's oracle on the cases it leaves out: these keyframes (each acked) are stored,
     and a mesh request afterwards (once every field trained) is answered, not INTERNAL."""
     svc, ngm = seeded
     bases = _bases(frames)
