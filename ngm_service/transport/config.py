@@ -6,6 +6,7 @@ from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
+from ngm_service.transport.access import AccessConfig
 from ngm_service.transport.security import AuthConfig, TlsConfig
 
 
@@ -41,6 +42,23 @@ class TransportConfig(BaseModel):
     """TLS of the links (use ``tls/`` endpoints); None: plain TCP (docs/deployment.md)."""
     auth: AuthConfig | None = None
     """Zenoh user/password authentication; None: none (loopback-only default)."""
+    access: AccessConfig | None = None
+    """Roles of the map (reader / writer / admin), enforced by the embedded router's access
+    control; needs authentication (``auth.dictionary_file`` or mutual TLS). None: every
+    session that may connect may do everything (transport/access.py)."""
+
+    @model_validator(mode="after")
+    def _roles_need_identities(self) -> TransportConfig:
+        if self.access is None or self.mode != "router":
+            return self
+        has_users = self.auth is not None and self.auth.dictionary_file is not None
+        has_certs = self.tls is not None and self.tls.listen_certificate is not None
+        if not (has_users or has_certs):
+            raise ValueError(
+                "transport.access: roles need authenticated identities: set "
+                "transport.auth.dictionary_file (usrpwd) or TLS with client certificates"
+            )
+        return self
 
     @model_validator(mode="after")
     def _tls_endpoints(self) -> TransportConfig:

@@ -24,17 +24,22 @@ from typing import Any
 import zenoh
 
 from ngm_schemas import ENCODING, FrameMsg, MapKeys, SchemaError, decode, encode
-from ngm_service.core.errors import NotReady, Overloaded
+from ngm_service.core.errors import InvalidInput, NotReady, Overloaded
 from ngm_service.engine import EngineEvent, MappingEngine, SetFramePose
 from ngm_service.transport import convert
 from ngm_service.transport.config import TransportConfig
 from ngm_service.transport.errors import to_error_reply
 from ngm_service.transport.handlers import Handlers, ServiceInfo
+from ngm_service.transport.limits import payload_limit
 
 logger = logging.getLogger(__name__)
 
 Handler = Callable[[bytes], bytes]
 _EVENT_QUEUE = 64
+SLOW_RECEIVE_THREADS = 4
+"""Receive threads of the mesh and of the render key: each waits for its request's reply, so
+one of them would hold every other client's mesh (or render) behind the one in progress; the
+engine queues them (``engine.slow_queue_size``) and bounds their cost and duration."""
 _FRAME_WARN_S = 10.0
 """Least seconds between two warnings about invalid frame poses."""
 
@@ -76,8 +81,8 @@ class NgmServer:
             k.keyframe: (h.keyframe, n),
             k.graph: (h.graph, 1),
             k.sdf: (h.sdf, self.cfg.sdf_receive_threads),
-            k.mesh: (h.mesh, 1),
-            k.render: (h.render, 1),
+            k.mesh: (h.mesh, SLOW_RECEIVE_THREADS),
+            k.render: (h.render, SLOW_RECEIVE_THREADS),
             k.status: (h.status, 1),
             k.save: (h.save, 1),
             k.reset: (h.reset, 1),
@@ -226,7 +231,7 @@ def answer(query: zenoh.Query, handler: Handler, key: str) -> None:
     """
     with query:
         try:
-            payload = b"" if query.payload is None else query.payload.to_bytes()
+            payload = b"" if query.payload is None else _bounded_bytes(query.payload, key)
             out = handler(payload)
         except Exception as exc:  # every failure becomes an ErrorReply; none goes unanswered
             _reply_err(query, exc, key)
@@ -235,6 +240,18 @@ def answer(query: zenoh.Query, handler: Handler, key: str) -> None:
             query.reply(query.key_expr, out, encoding=ENCODING)
         except zenoh.ZError as exc:
             logger.warning("reply on %s failed: %s", key, exc)
+
+
+def _bounded_bytes(payload: zenoh.ZBytes, key: str) -> bytes:
+    """The payload's bytes, unless it is larger than the key takes (checked before the copy).
+
+    Raises:
+        InvalidInput: Too large; names the size and the limit.
+    """
+    size, limit = len(payload), payload_limit(key)
+    if size > limit:
+        raise InvalidInput(f"payload: {size} bytes exceed the limit of {key} ({limit} bytes)")
+    return payload.to_bytes()
 
 
 def _reply_err(query: zenoh.Query, exc: Exception, key: str) -> None:

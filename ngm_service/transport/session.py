@@ -14,6 +14,8 @@ from typing import Any
 
 import zenoh
 
+from ngm_schemas import MapKeys
+from ngm_service.transport.access import acl_settings
 from ngm_service.transport.config import TransportConfig
 from ngm_service.transport.security import check_endpoints, zenoh_settings
 
@@ -68,6 +70,26 @@ def hermetic_config(
     return cfg
 
 
+MAX_MESSAGE_BYTES = 88 << 20
+"""Largest message the embedded router takes: the largest valid request is a 4096x3072
+keyframe (85 MiB, ``limits.KEYFRAME_MAX_BYTES``). Zenoh's default is 1 GiB, and the router
+buffers a message's fragments up to this bound before it drops one that is too large."""
+ACCEPT_PENDING = 1000
+"""Connections the router keeps in the handshake at once (Zenoh's default: 100)."""
+ACCEPT_TIMEOUT_MS = 2000
+"""How long a connection may take to finish the handshake (Zenoh's default: 10 s), so that
+idle or unauthenticated sockets cannot hold the pending slots and lock valid clients out."""
+
+
+def door_limits() -> dict[str, Any]:
+    """Zenoh settings that bound what one peer may cost the embedded router."""
+    return {
+        "transport/link/rx/max_message_size": MAX_MESSAGE_BYTES,
+        "transport/unicast/accept_pending": ACCEPT_PENDING,
+        "transport/unicast/accept_timeout": ACCEPT_TIMEOUT_MS,
+    }
+
+
 def open_service_session(cfg: TransportConfig) -> zenoh.Session:
     """Open the service's session: an embedded router, or a client of an existing router.
 
@@ -83,6 +105,10 @@ def open_service_session(cfg: TransportConfig) -> zenoh.Session:
     """
     check_endpoints(cfg.listen if cfg.mode == "router" else (), cfg.auth)
     security = zenoh_settings(cfg.tls, cfg.auth)
+    if cfg.mode == "router":
+        security.update(door_limits())
+        if cfg.access is not None:
+            security.update(acl_settings(MapKeys(cfg.map_id), cfg.access))
     if cfg.mode == "router":
         any_port = any(ep.rsplit(":", 1)[-1] == "0" for ep in cfg.listen)
         zcfg = hermetic_config(
