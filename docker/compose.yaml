@@ -6,9 +6,20 @@ services:
     build:
       context: ..
       dockerfile: docker/Dockerfile.cpu
-    command: ["serve", "--profile", "cpu", "--data-dir", "/data", "--map-id", "default"]
+    # --insecure: the service listens on the private network below without authentication,
+    # so any container on ngm-net may send keyframes or reset the map. It is here because
+    # ngm-replay has no credential options yet. To require users instead, drop --insecure and
+    # give the service a users file (user:password lines; docs/deployment.md, "Docker"):
+    #   environment:
+    #     NGM_TRANSPORT__AUTH: '{"dictionary_file": "/run/secrets/ngm_users"}'
+    #   secrets: [ngm_users]
+    # (and the top-level `secrets: {ngm_users: {file: ./users.txt}}`).
+    command: ["serve", "--profile", "cpu", "--data-dir", "/data", "--map-id", "default",
+              "--insecure"]
     volumes:
       - ngm-data:/data
+      # numba's compiled kernels (loaded with pickle): mounted by the service only
+      - ngm-numba-cache:/home/ngm/.cache/numba
     ports:
       - "127.0.0.1:7447:7447"
     networks: [ngm-net]
@@ -24,9 +35,10 @@ services:
       dockerfile: docker/Dockerfile.cpu
     entrypoint: ["ngm-replay"]
     command: ["synthetic:apartment?seed=0&frames=300", "--connect", "tcp/ngm:7447",
-              "--mesh-out", "/data/replay_mesh.ply"]
+              "--mesh-out", "/out/replay_mesh.ply"]
     volumes:
-      - ngm-data:/data
+      # its own volume: the replay never sees the service's data (log, checkpoints)
+      - replay-out:/out
     networks: [ngm-net]
     depends_on:
       ngm:
@@ -39,3 +51,5 @@ networks:
 
 volumes:
   ngm-data:
+  ngm-numba-cache:
+  replay-out:
