@@ -49,7 +49,7 @@ def test_a_keyframe_of_another_size_is_refused_before_the_ack(ngm, frames) -> No
     _until(lambda: ngm.status().keyframes == 1)
 
 
-def test_invalid_sizes_and_intrinsics_raise_ngm_invalid_request(ngm, frames) -> None:
+def test_degenerate_render_is_refused_at_once(ngm, frames) -> None:
     f = frames[0]
     ngm.add_keyframe(0, f.rgb, f.depth_m, f.intrinsics, f.T_W_C)
     t0 = time.monotonic()
@@ -57,6 +57,12 @@ def test_invalid_sizes_and_intrinsics_raise_ngm_invalid_request(ngm, frames) -> 
         with pytest.raises(NgmInvalidRequest, match=f"{name}: must be >= 1"):
             ngm.render(f.T_W_C, f.intrinsics, w, h)
     assert time.monotonic() - t0 < 1.0  # refused at once, nothing sent
+    view = ngm.render(f.T_W_C, f.intrinsics, 16, 12)  # the service still serves
+    assert view.depth_m.shape == (12, 16)
+
+
+def test_client_validation_raises_ngm_invalid_request(ngm, frames) -> None:
+    f = frames[0]
     bad = {"fx": -525.0, "fy": 525.0, "cx": 31.5, "cy": 23.5, "width": 64, "height": 48}
     with pytest.raises(NgmInvalidRequest, match="fx"):
         ngm.add_keyframe(1, f.rgb, f.depth_m, bad, f.T_W_C)
@@ -64,5 +70,5 @@ def test_invalid_sizes_and_intrinsics_raise_ngm_invalid_request(ngm, frames) -> 
         ngm.render(f.T_W_C, bad, 16, 12)
     with pytest.raises(NgmInvalidRequest, match="missing cy"):
         ngm.render(f.T_W_C, {k: v for k, v in bad.items() if k != "cy"}, 16, 12)
-    view = ngm.render(f.T_W_C, f.intrinsics, 16, 12)  # the service still serves
-    assert view.depth_m.shape == (12, 16)
+    with pytest.raises(NgmInvalidRequest, match="writer_id"):
+        NgmClient(ngm.session, writer_id="no spaces/slashes")
