@@ -155,6 +155,7 @@ def _marks(sc: LoopScenario, points: int) -> set[int]:
 
 def run_loop(args: argparse.Namespace) -> dict[str, Any]:
     """Run the benchmark described by parsed ``ngm-bench loop`` arguments; returns the record."""
+    from ngm_service.bench import loop_baselines as lb
     from ngm_service.bench import loop_runs as lr
     from ngm_service.bench.speed import setup_profile
     from ngm_service.datasets import open_dataset
@@ -204,9 +205,9 @@ def run_loop(args: argparse.Namespace) -> dict[str, Any]:
         sf_budget=args.sf_budget,
         sf_encoding=args.sf_encoding,
     )
-    tsdf = lr.run_tsdf(ctx, sc)
+    tsdf = lb.run_tsdf(ctx, sc)
     ours = lr.run_ours(ctx, sc)
-    sf = lr.run_single_field(ctx, sc, ours)
+    sf = lb.run_single_field(ctx, sc, ours)
     apply_ms = ours["update_apply_ms"]
     record: dict[str, Any] = {
         "bench": "loop",
