@@ -101,10 +101,12 @@ class WriterLease:
     def _save(self) -> None:
         if self._path is None:
             return
+        from ngm_service.storage.data_dir import open_private
+
         temp = self._path.with_suffix(".tmp")
         try:
-            temp.write_text(json.dumps({"holder": self.holder}))
-            os.chmod(temp, 0o600)
+            with open_private(temp) as file:  # 0600 from the start, whatever the umask
+                file.write(json.dumps({"holder": self.holder}).encode())
             os.replace(temp, self._path)
         except OSError as exc:  # the lease still holds in memory; only a restart forgets it
             logger.warning("writer lease not saved to %s: %s", self._path, exc)

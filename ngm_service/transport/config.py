@@ -52,11 +52,11 @@ class TransportConfig(BaseModel):
         if self.access is None or self.mode != "router":
             return self
         has_users = self.auth is not None and self.auth.dictionary_file is not None
-        has_certs = self.tls is not None and self.tls.listen_certificate is not None
+        has_certs = self.tls is not None and self.tls.enable_mtls  # client certificates
         if not (has_users or has_certs):
             raise ValueError(
                 "transport.access: roles need authenticated identities: set "
-                "transport.auth.dictionary_file (usrpwd) or TLS with client certificates"
+                "transport.auth.dictionary_file (usrpwd) or tls.enable_mtls (client certificates)"
             )
         return self
 

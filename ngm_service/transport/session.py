@@ -103,7 +103,7 @@ def open_service_session(cfg: TransportConfig) -> zenoh.Session:
     Raises:
         ValueError: Client or peer mode without connect endpoints.
     """
-    check_endpoints(cfg.listen if cfg.mode == "router" else (), cfg.auth)
+    check_endpoints(cfg.listen if cfg.mode == "router" else (), cfg.auth, cfg.tls)
     security = zenoh_settings(cfg.tls, cfg.auth)
     if cfg.mode == "router":
         security.update(door_limits())

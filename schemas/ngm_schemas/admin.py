@@ -34,4 +34,4 @@ class Ack(WireMessage):
     """Map version after the request."""
 
     detail: str = Field(default="", max_length=4096)
-    """Optional human-readable note (e.g. the snapshot path after a save)."""
+    """Optional human-readable note (e.g. the checkpoint's file name after a save)."""
