@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import logging
 from collections.abc import Callable
 from contextlib import AbstractContextManager, nullcontext
 
@@ -30,6 +31,8 @@ from ngm_service.training.sampling import (
     sample_rays,
     visible_fields,
 )
+
+logger = logging.getLogger(__name__)
 
 LOSS_NAMES = LOSS_ORDER
 WriteGuard = Callable[[], AbstractContextManager]
@@ -214,9 +217,19 @@ class Trainer:
         return {"steps": self.steps, "generator": self.generator.get_state()}
 
     def load_state_dict(self, d: dict) -> None:
-        """Restore from :meth:`state_dict`."""
+        """Restore from :meth:`state_dict`. A generator state of another device's layout (a
+        map written on CPU restored on CUDA, or back: 5,056 vs 16 bytes) cannot be set; the
+        sampler is then reseeded from the saved step count, with a warning: only which rays
+        are drawn next differs, the map itself is restored exactly."""
         self.steps = int(d["steps"])
-        self.generator.set_state(d["generator"])
+        try:
+            self.generator.set_state(d["generator"])
+        except RuntimeError as exc:
+            seed = self.cfg.seed + self.steps
+            logger.warning(
+                "sampler state of another device layout (%s); reseeded with %d", exc, seed
+            )
+            self.generator.manual_seed(seed)
 
 
 def observed_fields(

@@ -153,3 +153,22 @@ def test_choose_fields_prefers_observed_and_replaces_invisible() -> None:
     # Not enough visible non-observed fields: observed ones fill the batch.
     visible = torch.tensor([True, True, True, True, False, False, False, True])
     assert choose_fields(cand, 4, 2, visible, 4).tolist() == [10, 11, 12, 23]
+
+
+def test_restore_across_devices_reseeds_a_foreign_generator_state(keyframes, caplog) -> None:
+    """A map written on CPU (5,056-byte generator state) restores on CUDA (16 bytes), and
+    back: ``set_state`` of the other layout raises, the sampler reseeds with a warning."""
+    cfg = TrainingConfig(fields_per_step=2, rays_per_field=64)
+    _, store, trainer = build(keyframes, cfg)
+    trainer.step(store)
+    saved = trainer.state_dict()
+    cuda_layout = {**saved, "generator": torch.zeros(16, dtype=torch.uint8)}  # 16-byte state
+    with caplog.at_level("WARNING", logger="ngm_service.training.trainer"):
+        trainer.load_state_dict(cuda_layout)
+    assert trainer.steps == saved["steps"]
+    assert any("another device layout" in r.getMessage() for r in caplog.records)
+    again = build(keyframes, cfg)[2]
+    again.load_state_dict(cuda_layout)  # the same reseed: runs stay reproducible
+    assert torch.equal(trainer.generator.get_state(), again.generator.get_state())
+    trainer.load_state_dict(saved)  # its own layout still restores exactly
+    assert torch.equal(trainer.generator.get_state(), saved["generator"])
