@@ -17,10 +17,12 @@ class StorageConfig(BaseModel):
     """Directory for the write-ahead log and checkpoints; None keeps everything in memory."""
     depth_format: Literal["float16", "uint16"] = "float16"
     """In-memory depth encoding of stored keyframes."""
-    keyframe_ram_mb: float | None = Field(None, gt=0)
-    """Cap of the keyframe images held in RAM, MiB (None = no cap). Older keyframes spill to
-    ``<data_dir>/spill`` (without a data dir: a private temporary directory removed at exit)
-    and are read back for training at a reduced rate; read-back rows count against the cap."""
+    keyframe_ram_mb: float | None = Field(2048.0, gt=0)
+    """Cap of the keyframe images held in RAM, MiB (None = no cap; the default 2 GiB holds
+    some 1,400 keyframes of 640x480, so a long run cannot grow without bound). Older
+    keyframes spill to ``<data_dir>/spill`` (without a data dir: a private temporary
+    directory removed at exit) and are read back for training at a reduced rate; read-back
+    rows count against the cap."""
     max_keyframes_in_ram: int | None = Field(None, ge=2)
     """Cap of the keyframes with images in RAM, read-back ones included (None = no cap); spills
     like ``keyframe_ram_mb`` (with both set, the smaller cap applies)."""
@@ -34,6 +36,6 @@ class StorageConfig(BaseModel):
     """Newest checkpoints kept in the data dir (older ones are deleted after each save)."""
     wal_segment_max_bytes: int = Field(64 << 20, ge=1 << 20)
     """Size at which the write-ahead log starts a new segment file."""
-    wal_compaction: bool = False
-    """Delete log segments that every kept checkpoint covers; only safe once checkpoints (or
-    the keyframe store) hold the keyframes' images, which the log otherwise archives."""
+    wal_compaction: bool = True
+    """Delete log segments that every kept checkpoint covers (the engine's checkpoints hold
+    every keyframe's images, so nothing is lost); False keeps the whole log as an archive."""

@@ -167,7 +167,8 @@ def test_cap_too_small_and_bad_settings_are_refused(tmp_path: Path) -> None:
 
 
 def test_count_cap_and_factory(tmp_path: Path) -> None:
-    assert type(build_keyframe_store(StorageConfig())) is KeyframeStore
+    assert type(build_keyframe_store(StorageConfig(keyframe_ram_mb=None))) is KeyframeStore
+    assert isinstance(build_keyframe_store(StorageConfig()), CappedKeyframeStore)  # capped
     cfg = StorageConfig(data_dir=tmp_path, max_keyframes_in_ram=3, read_back_keyframes=1)
     store = build_keyframe_store(cfg)
     assert isinstance(store, CappedKeyframeStore)
