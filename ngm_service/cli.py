@@ -1,4 +1,4 @@
-"""``ngm-service``: serve, demo, status, dump-config, check."""
+"""``ngm-service``: serve, demo, status, dump-config, acl, check."""
 
 from __future__ import annotations
 
@@ -60,6 +60,11 @@ def _parser() -> argparse.ArgumentParser:
     dump = sub.add_parser("dump-config", help="print the effective settings as YAML")
     _add_settings_args(dump)
 
+    acl = sub.add_parser(
+        "acl", help="print the access_control block of transport.access for a Zenoh router"
+    )
+    _add_settings_args(acl)
+
     check = sub.add_parser("check", help="report versions, CUDA and the chosen device")
     _add_settings_args(check)
     check.add_argument("--json", action="store_true", help="print JSON")
@@ -107,6 +112,19 @@ def _check(args: argparse.Namespace) -> int:
     return 0 if not device.startswith("unavailable") else 1
 
 
+def _acl(args: argparse.Namespace) -> int:
+    """Print the roles' ACL as JSON (for an external router's config); 2 without roles."""
+    from ngm_schemas import MapKeys
+    from ngm_service.transport.access import acl_settings
+
+    tc = _settings(args).transport
+    if tc.access is None:
+        print("ngm-service acl: no transport.access roles in the settings", file=sys.stderr)
+        return 2
+    print(json.dumps(acl_settings(MapKeys(tc.map_id), tc.access), indent=2))
+    return 0
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``ngm-service`` console script."""
     args = _parser().parse_args(argv)
@@ -121,6 +139,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             return 0
         if args.command == "check":
             return _check(args)
+        if args.command == "acl":
+            return _acl(args)
         if args.command == "demo":
             from ngm_service import demo
 

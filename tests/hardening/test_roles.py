@@ -9,16 +9,23 @@ client's query and her service token is never seen, so clients discover only the
 
 from __future__ import annotations
 
+import contextlib
+import io
+import json
+import socket
 import time
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import pytest
+import zenoh
 
 from ngm_client import NgmClient, NgmUnavailable
 from ngm_schemas import MapKeys
 from ngm_service.app import start_service
+from ngm_service.cli import main as cli_main
+from ngm_service.transport.session import hermetic_config
 from tests.conftest import tiny_settings
 
 USERS = {"reader": "r-pw", "writer": "w-pw", "admin": "a-pw", "mallory": "m-pw"}
@@ -104,3 +111,74 @@ def test_impostor_under_acl_never_receives_a_query(service: Any, frames: list[An
         assert found == [keys.service(str(service.session.zid()))]
         impostor.undeclare()
         token.undeclare()
+
+
+@pytest.mark.timeout(120)
+def test_role_service_behind_an_external_router(tmp_path: Path, frames: list[Any]) -> None:
+    """``ngm-service acl``'s block on an external router: the service joins as user
+    ``ngm-service`` (role services) and serves; a reader queries; mallory cannot serve."""
+    users = tmp_path / "users.txt"
+    users.write_text("".join(f"{u}:{p}\n" for u, p in {**USERS, "ngm-service": "s-pw"}.items()))
+    roles = tmp_path / "roles.yaml"
+    roles.write_text(
+        json.dumps(
+            {
+                "transport": {
+                    "mode": "client",
+                    "connect": ["tcp/127.0.0.1:7447"],
+                    "access": {**ACCESS, "services": {"users": ["ngm-service"]}},
+                }
+            }
+        )
+    )
+    out = tmp_path / "acl.json"
+    buf = io.StringIO()
+    with contextlib.redirect_stdout(buf):
+        assert cli_main(["acl", "--config", str(roles)]) == 0
+    out.write_text(buf.getvalue())
+    port = _free_port()
+    router = zenoh.open(
+        hermetic_config(
+            "router",
+            listen=[f"tcp/127.0.0.1:{port}"],
+            extra={
+                "transport/auth/usrpwd/dictionary_file": str(users),
+                **json.loads(out.read_text()),
+            },
+        )
+    )
+    endpoint = f"tcp/127.0.0.1:{port}"
+    settings = tiny_settings(
+        endpoint,
+        transport={"auth": {"user": "ngm-service", "password": "s-pw"}},
+        engine={"mode": "continuous", "ack": "accepted"},
+    )
+    svc = start_service(settings)
+    try:
+        with NgmClient.connect(endpoint, user="writer", password=USERS["writer"]) as writer:
+            writer.wait_until_ready(30.0)
+            assert not _send(writer, 0, frames[0]).duplicate
+            assert writer.sdf(POINTS).sdf_m.shape == (4,)
+        with _client_at(endpoint, "mallory") as mallory:
+            got: list[Any] = []
+            qbl = mallory.session.declare_queryable(
+                MapKeys().sdf, lambda q: got.append(q), complete=True
+            )
+            with NgmClient.connect(endpoint, user="reader", password=USERS["reader"]) as reader:
+                for _ in range(5):
+                    assert reader.sdf(POINTS).sdf_m.shape == (4,)
+            assert got == []
+            qbl.undeclare()
+    finally:
+        svc.close()
+        router.close()
+
+
+def _client_at(endpoint: str, user: str) -> NgmClient:
+    return NgmClient.connect(endpoint, user=user, password=USERS[user], timeout_s=3.0)
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
