@@ -130,11 +130,18 @@ else
   PYTEST_SUMMARY="tests/gpu not found"
 fi
 QUALITY_TAIL="$(tail -n 3 "$WORK/quality.err" | tr -d '"\\' | tr '\n' ' ' | cut -c1-300)"
+# torch.compile falls back to eager with only a warning (core/compiled.py): on a card that is a
+# failure of this check (the CUDA image needs a compiler and Python headers for Triton).
+FALLBACKS="$(grep -c 'torch.compile of .* failed, using eager' "$WORK/quality.err" || true)"
+COMPILED=true
+[[ "${FALLBACKS:-0}" -gt 0 ]] && COMPILED=false
+[[ $COMPILED == true ]] || echo "gpu_check: FAILED: $FALLBACKS torch.compile fallbacks to eager" >&2
 
 emit skipped=false device=cuda "gpu_name=$GPU_NAME" "torch=$TORCH" "cuda=$CUDA" \
   "scene=$SCENE" profile=paper "fps=$FPS" "points_per_s=$POINTS_PER_S" "f1_5cm=$F1" \
-  "truncated=$TRUNCATED" "quality_rc=$QUALITY_RC" \
+  "truncated=$TRUNCATED" "quality_rc=$QUALITY_RC" "compiled=$COMPILED" \
+  "compile_fallbacks=${FALLBACKS:-0}" \
   "quality_stderr_tail=$QUALITY_TAIL" "pytest_rc=$PYTEST_RC" "pytest=$PYTEST_SUMMARY" \
   "wall_s=$(( $(date +%s) - START ))"
 # Exit non-zero when something ran and failed, so CI notices; the JSON is printed either way.
-[[ $QUALITY_RC -eq 0 && ( $PYTEST_RC -eq 0 || $PYTEST_RC -eq 5 ) ]]
+[[ $QUALITY_RC -eq 0 && $COMPILED == true && ( $PYTEST_RC -eq 0 || $PYTEST_RC -eq 5 ) ]]
