@@ -2,7 +2,8 @@
 
 Every command carries a ``concurrent.futures.Future`` that the worker resolves with the command's
 result or a domain exception (``core.errors``). Queries carry a deadline (monotonic seconds):
-one that is still queued when its deadline passes fails with ``DeadlineExceeded``.
+one that is still queued when its deadline passes fails with ``DeadlineExceeded``, and so does
+one cut into units (mesh, render, a big SDF query) whose deadline passes between two units.
 """
 
 from __future__ import annotations
@@ -49,6 +50,9 @@ class Command:
     """``time.monotonic()`` after which the command is not started any more."""
     future: Future[Any] = field(default_factory=Future, init=False, repr=False, kw_only=True)
     """Resolved by the worker with the result or a domain exception."""
+    abandoned: bool = field(default=False, init=False, repr=False, kw_only=True)
+    """The caller stopped waiting (``MappingEngine.call`` timed out): a command cut into
+    units (mesh, render, a big SDF query) is dropped before its next unit."""
     lane = Lane.INGEST
 
     def expired(self, now_s: float | None = None) -> bool:
@@ -63,6 +67,10 @@ class Command:
         if self.deadline_s is None:
             return False
         return (time.monotonic() if now_s is None else now_s) > self.deadline_s
+
+    def given_up(self) -> bool:
+        """True when nobody waits for the result any more (deadline passed or abandoned)."""
+        return self.abandoned or self.future.cancelled() or self.expired()
 
 
 @dataclass

@@ -32,7 +32,31 @@ class EngineConfig(BaseModel):
     slow_queue_size: int = Field(8, ge=1)
     """Pending mesh / render queries before BUSY."""
     render_chunk_pixels: int = Field(16_384, ge=256)
-    """Pixels rendered per unit of work; SDF queries are served between units."""
+    """Most pixels rendered per unit of work (fewer when a unit would take longer than
+    ``slow_unit_s``); SDF queries, ingest and training are served between units."""
+    slow_unit_s: float = Field(0.025, gt=0)
+    """Target duration of one unit of a mesh or render query (a tile of the view, a batch of
+    mesh blocks; sized from the units before it). The map lock is held for a unit, so an SDF
+    query waits at most about this long for one."""
+    slow_share: float = Field(0.33, gt=0, le=1)
+    """While training runs, mesh and render units get at most this fraction of the worker's
+    time (training and ingest the rest): the largest render or mesh slows training by about a
+    third at most, never stalls it. 1: one unit per turn whatever its cost. Without training (no
+    data, lockstep between keyframes, draining) slow queries run at full speed."""
+    max_render_cost: int = Field(67_108_864, ge=1)
+    """Largest render accepted, in pixel-samples: width x height x the samples of one ray
+    (coarse surface search to the far plane, depth samples, normals: ``render_samples_per_ray``
+    of the mapper). Beyond it the request is refused with INVALID_REQUEST before it is queued.
+    The default (2^26) admits 640x480 with the cpu profile (183 samples per ray) and refuses
+    1024x768 and 2048x2048. A 2-core CPU renders 0.4-1.5 M pixel-samples/s: the largest render
+    takes one to three minutes there (within ``slow_query_timeout_s``)."""
+    max_mesh_cells: int = Field(1_073_741_824, ge=1)
+    """Largest mesh accepted, in voxels: the volume within reach of the map's fields (cubes of
+    half a field radius that meet a field sphere) and within the requested bounds (all of it
+    without bounds), over voxel_size_m^3. Beyond it the request is refused with
+    INVALID_REQUEST before it is queued. The default (2^30, about a minute of meshing on a
+    2-core CPU) admits a 2 cm mesh of 8,500 m^3, a 1 cm mesh of 1,070 m^3 and a 5 mm mesh of
+    134 m^3 (a 5 mm mesh of the synthetic test room's fields, about 250 m^3, is refused)."""
     event_interval_s: float = Field(1.0, gt=0)
     """Least seconds between two 'training' map events."""
     query_thread: bool = True
@@ -42,6 +66,21 @@ class EngineConfig(BaseModel):
     """SDF queries (without gradient) waiting together are answered by one evaluation of up to
     this many points (with the query thread; 0: one by one). Concurrent planners then share the
     fixed cost of a query instead of queueing behind each other's."""
+    query_chunk_points: int = Field(16_384, ge=256)
+    """With the query thread, SDF queries of more points (a quarter of it with gradients) are
+    answered in chunks, the waiting smaller queries first between two chunks and the big
+    queries in turn (round robin): a planner's 1,000-point query never waits for another
+    client's 4M-point one. A query whose deadline passes between chunks is dropped (TIMEOUT).
+    Chunks are sized to take about ``query_unit_s`` (``engine.sdf_chunks``)."""
+    query_unit_s: float = Field(0.02, gt=0)
+    """Target duration of one chunk of a big SDF query (at least 1.5x the fixed cost of an
+    evaluation: a gradient query's is ~55 ms on a 2-core CPU)."""
+    query_bulk_share: float = Field(0.4, gt=0, le=1)
+    """While small SDF or status queries arrived within the last second, the chunks of big SDF
+    queries get at most this fraction of the query thread's time (it waits for small queries
+    between two chunks): below 0.5 a small query more often than not finds the thread free,
+    instead of waiting for half a chunk. Without small queries the chunks run back to back.
+    1: always back to back."""
     query_grace_s: float = Field(0.05, ge=0)
     """After answering a query, hold training this long so that the client's next query runs at
     once instead of waiting for a whole training step (0: train right away)."""

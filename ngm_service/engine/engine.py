@@ -23,6 +23,7 @@ from ngm_service.core.types import MeshResult
 from ngm_service.engine.admission import RESERVED_INGEST_SLOTS, Admission, enqueue
 from ngm_service.engine.commands import (
     Command,
+    ExtractMesh,
     IngestKeyframe,
     Lane,
     Lanes,
@@ -37,6 +38,7 @@ from ngm_service.engine.journal import Journal
 from ngm_service.engine.map_lock import MapLock
 from ngm_service.engine.periodic_save import PeriodicSave
 from ngm_service.engine.query_thread import QueryThread
+from ngm_service.engine.slow_jobs import check_cost, mesh_cells
 from ngm_service.engine.worker import EventCallback, Worker
 from ngm_service.engine.writer_lease import WriterLease
 from ngm_service.storage.config import StorageConfig
@@ -116,7 +118,15 @@ class MappingEngine:
             concurrent_queries=cfg.query_thread,
         )
         self._queries = (
-            QueryThread(self._worker, self._lanes, lock, cfg.query_batch_points)
+            QueryThread(
+                self._worker,
+                self._lanes,
+                lock,
+                cfg.query_batch_points,
+                cfg.query_chunk_points,
+                cfg.query_unit_s,
+                cfg.query_bulk_share,
+            )
             if cfg.query_thread
             else None
         )
@@ -233,6 +243,8 @@ class MappingEngine:
             UnknownKeyframe: A new graph update names keyframe ids never received (neither
                 stored nor queued); nothing is logged or applied and its seq stays free.
             Conflict: Another writer holds the map's writer lease (``engine.writer_lease``).
+            InvalidInput: A mesh or render beyond its cost bound (``engine.max_render_cost``,
+                ``engine.max_mesh_cells``; ``engine.slow_jobs.check_cost``).
             StorageFailed: The write-ahead log could not store the keyframe or update (disk
                 full); nothing was queued.
         """
@@ -244,6 +256,8 @@ class MappingEngine:
         warning = self._worker.memory_warning
         if warning is not None and isinstance(cmd, IngestKeyframe):
             raise Overloaded(warning)  # BUSY now rather than out of memory later
+        if cmd.lane is Lane.SLOW:  # refuse what would hold the worker for minutes
+            check_cost(self._worker.mapper, cmd, self.cfg, self._worker.spheres)
         if cmd.lane is not Lane.INGEST:
             enqueue(self._lanes, cmd)
             return cmd.future
@@ -267,6 +281,7 @@ class MappingEngine:
         try:
             return fut.result(timeout_s)
         except FutureTimeout:
+            cmd.abandoned = True  # one running in units is dropped before its next unit
             fut.cancel()
             raise DeadlineExceeded(f"no result within {timeout_s:.3g} s") from None
 
@@ -298,6 +313,21 @@ class MappingEngine:
     def set_event_callback(self, on_event: EventCallback | None) -> None:
         """Set the callback the worker calls after every change of the map (must not block)."""
         self._worker.on_event = on_event
+
+    def mesh_cells(self, voxel_size_m: float, bounds: Any = None) -> float:
+        """Voxels that a mesh request counts against ``engine.max_mesh_cells`` (the space
+        within reach of the map's fields and within ``bounds``, over ``voxel_size_m``^3)."""
+        return mesh_cells(ExtractMesh(voxel_size_m, bounds), self._worker.spheres)
+
+    @property
+    def slow_in_progress(self) -> bool:
+        """A mesh or render query is being worked on (any thread; read without a lock)."""
+        return self._worker.slow_in_progress
+
+    @property
+    def chunked_queries(self) -> int:
+        """Big SDF queries being answered chunk by chunk (``engine.sdf_chunks``; any thread)."""
+        return 0 if self._queries is None else self._queries.chunked_in_progress
 
     @property
     def iterations(self) -> int:

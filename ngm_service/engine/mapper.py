@@ -10,6 +10,7 @@ map from ingest and ``mapper_state`` reports and saves it (both mixed into ``Map
 
 from __future__ import annotations
 
+import math
 import threading
 import time
 from collections.abc import Generator
@@ -180,9 +181,10 @@ class Mapper(MapIngest, MapState):
                 return done.value
 
     def mesh_steps(
-        self, voxel_size_m: float | None = None, bounds: Any = None
+        self, voxel_size_m: float | None = None, bounds: Any = None, *, unit_s: float | None = None
     ) -> Generator[None, None, MeshResult]:
-        """:meth:`mesh` in block batches: yields between batches, returns the ``MeshResult``."""
+        """:meth:`mesh` in block batches: yields between batches, returns the ``MeshResult``
+        (``unit_s``: size the batches to take about that long, see ``extract_mesh_steps``)."""
         self.warm_up_queries()
         box = None if bounds is None else np.asarray(bounds, np.float64).reshape(2, 3)
         return extract_mesh_steps(
@@ -191,11 +193,29 @@ class Mapper(MapIngest, MapState):
             voxel_size_m=voxel_size_m,
             bounds=box,
             cache=self.mesh_cache,
+            unit_s=unit_s,
             # with the prior, coverage already marks unobserved space (no surface there)
             seen_fn=self._seen
             if self.query_cfg.mesh_cull_unseen and self.bank.prior is None
             else None,
         )
+
+    def field_spheres_W(self) -> tuple[np.ndarray, float] | None:
+        """float64 ``[F, 3]`` world centres of the alive fields and their radius (None: no
+        field): the space a mesh of the whole map searches (the engine's mesh cost bound)."""
+        ids = self.bank.alive_ids()
+        if ids.numel() == 0:
+            return None
+        centers = self.bank.centers_W()[ids.to(self.bank.centers_W().device)]
+        return centers.detach().double().cpu().numpy().reshape(-1, 3), float(self.bank.radius_m)
+
+    def render_samples_per_ray(self) -> int:
+        """Most samples one rendered pixel evaluates (the engine's render cost bound): the
+        coarse surface search to the far plane, the depth-guided samples, and the normal's
+        gradient (6 evaluations by central differences, about as many by autograd)."""
+        q = self.query_cfg
+        coarse = math.ceil(q.render_far_m / (q.render_coarse_step_tau * self.map_cfg.truncation_m))
+        return coarse + 1 + q.render_depth_samples + 6
 
     def _seen(self, p_W: torch.Tensor, margin_m: float) -> torch.Tensor:
         """bool [N]: some stored keyframe (current pose) saw the point (see queries.visibility)."""

@@ -5,23 +5,31 @@ Each turn of the loop does, in this order:
 1. every waiting fast query (SDF, status), each checked against its deadline;
 2. the re-fusion of one field whose prior a graph update left stale (``map.prior_upkeep``;
    training waits for the last of them, ingest does not);
-3. one unit of the current slow query (a band of a rendered view, a mesh extraction);
+3. one unit of the current slow query (a tile of a rendered view, a batch of mesh blocks;
+   each sized to take about ``slow_unit_s``), unless training has not yet had its share of
+   the time since the last unit (``slow_share``: while training runs, slow units get at most
+   that fraction of the worker's time); a slow query whose deadline passed, or whose caller
+   stopped waiting, is dropped between two units (its future fails with DeadlineExceeded);
 4. then one ingest command (keyframe, graph update, frame pose, save, reset), or else
 5. one training step, except within ``query_grace_s`` of the last query (so that a client's
    back-to-back queries do not each wait for a step; training still runs at least every
    ``max_train_gap_s``). Continuous mode trains whenever there is data; lockstep mode runs
    the ``iterations_per_frame`` steps owed to the last keyframe, whose ack waits for them.
 
-So a mesh or render advances by one unit per turn while ingest and training go on between its
-units (they used to wait for the whole extraction).
+So a mesh or render advances by at most one unit per turn while ingest and training go on
+between its units (they used to wait for the whole extraction), and training keeps at least
+``1 - slow_share`` of its rate during the largest mesh or render (whose cost the engine bounds
+before queueing it: ``max_render_cost``, ``max_mesh_cells``).
 
-So a fast query waits for at most the units of one turn: a training step, a render band
-(``render_chunk_pixels``) or one mesh unit. With ``concurrent_queries`` the fast lane is served
-by the engine's query thread instead (``engine.query_thread``) and a query waits at most for a
-unit that holds the map lock: an ingest command, a render band or mesh unit, or the write-back
-of a training step (not the whole step). A mapper with ``mesh_steps(voxel_size_m, bounds)``
-(a generator that yields between block batches and returns the ``MeshResult``) is meshed in
-those batches; otherwise ``mesh`` is one unit and its duration is the bound.
+So a fast query waits for at most the units of one turn: a training step, a render tile
+(``slow_unit_s``, at most ``render_chunk_pixels``) or one mesh unit. With
+``concurrent_queries`` the fast lane is served by the engine's query thread instead
+(``engine.query_thread``; big SDF queries in chunks, ``engine.sdf_chunks``) and a query waits
+at most for a unit that holds the map lock: an ingest command, a render tile or mesh unit, a
+chunk of a big SDF query, or the write-back of a training step (not the whole step). A mapper
+with ``mesh_steps(voxel_size_m, bounds)`` (a generator that yields between block batches and
+returns the ``MeshResult``) is meshed in those batches; otherwise ``mesh`` is one unit and its
+duration is the bound.
 
 This module holds the loop and its choices; ``worker_lanes`` takes the work from each lane and
 ``worker_execution`` runs a command (its future, the lockstep ack, the map events).
@@ -38,11 +46,13 @@ from collections.abc import Callable, Iterator
 from contextlib import contextmanager, nullcontext
 from typing import Any
 
+from ngm_service.core.errors import DeadlineExceeded, NotReady
 from ngm_service.core.thread_priority import lower_thread_priority
 from ngm_service.engine.commands import Command, Lanes, MapperLike
 from ngm_service.engine.config import EngineConfig
 from ngm_service.engine.map_lock import MapLock
 from ngm_service.engine.query_batch import answer_batch
+from ngm_service.engine.sdf_chunks import SdfChunks
 from ngm_service.engine.slow_jobs import SlowJob
 from ngm_service.engine.worker_execution import CommandExecution, EventCallback, Lockstep
 from ngm_service.engine.worker_lanes import LaneService
@@ -92,6 +102,12 @@ class Worker(LaneService, CommandExecution):
         self._save = save
         self.on_event = on_event
         self._slow: tuple[Command, SlowJob] | None = None
+        self._slow_debt_s = 0.0  # slow-unit seconds not yet matched by training (time share)
+        self._slow_work_s = 0.0  # seconds of work on the current slow job
+        self._slow_units = 0
+        self.spheres: Any = None
+        """The map's field spheres as of the last ingest command (``Mapper.field_spheres_W``;
+        read by any thread)."""
         self._lockstep: Lockstep | None = None
         self._has_data = False
         self._last_event_s = 0.0
@@ -104,6 +120,11 @@ class Worker(LaneService, CommandExecution):
         self.started_perf_s = time.perf_counter()
         self.memory_warning: str | None = None
         """Set while device memory is above ``memory_high_water`` (read by any thread)."""
+
+    @property
+    def slow_in_progress(self) -> bool:
+        """A mesh or render query has started and is not finished (any thread)."""
+        return self._slow is not None
 
     def mark_has_data(self) -> None:
         """Allow training before the first keyframe (after a checkpoint was loaded)."""
@@ -119,16 +140,20 @@ class Worker(LaneService, CommandExecution):
             drain: Stop training; return when every queue is empty.
         """
         self.check_memory()
+        self.refresh_spheres()
         lower_thread_priority(self._cfg.worker_niceness)
         self._start_warm_up()
-        while not stop.is_set():
-            self._lanes.wake.clear()
-            busy = self.turn(train=not drain.is_set())
-            self.version = self.mapper.map_version
-            if drain.is_set() and not busy:
-                return
-            if not busy:
-                self._lanes.wake.wait(self.idle_wait_s())
+        try:
+            while not stop.is_set():
+                self._lanes.wake.clear()
+                busy = self.turn(train=not drain.is_set())
+                self.version = self.mapper.map_version
+                if drain.is_set() and not busy:
+                    return
+                if not busy:
+                    self._lanes.wake.wait(self.idle_wait_s())
+        finally:  # a mesh or render cut short by the stop must not leave its client waiting
+            self._abort_slow(NotReady("the service is shutting down"))
 
     def _start_warm_up(self) -> None:
         """Start the query and training compiles now, not at the first query or keyframe
@@ -163,7 +188,9 @@ class Worker(LaneService, CommandExecution):
         if busy:
             self.note_query()
         repairing = self._upkeep_one()
-        busy |= repairing | self._slow_unit()
+        busy |= repairing
+        if self._slow is None or self._slow_due(train):
+            busy |= self._slow_unit()
         if self._lockstep is None and not self._training_overdue(train) and self._ingest_one():
             return True
         if repairing:  # the map matches the graph again before training goes on (~1 s)
@@ -206,6 +233,33 @@ class Worker(LaneService, CommandExecution):
         lock when queries run on another thread)."""
         with self._serving_query():
             self._execute(cmd, self._run_fast)
+
+    def start_command(self, cmd: Command) -> bool:
+        """Mark a command running (False: cancelled, or failed as expired while queued)."""
+        return self._start(cmd)
+
+    def execute_chunk(self, job: SdfChunks) -> bool:
+        """Answer one chunk of a big SDF query started with ``start_command`` (the caller
+        holds the map lock). A chunk does not hold training back (``query_grace_s`` is for
+        interactive queries). Returns True once the query is resolved: answered, failed, or
+        dropped because its deadline passed or its caller stopped waiting."""
+        cmd = job.cmd
+        if cmd.given_up():
+            cmd.future.set_exception(
+                DeadlineExceeded(
+                    f"deadline passed after {job.done:,} of {job.total:,} points "
+                    f"({job.work_s:.1f} s of work): the query was cancelled"
+                )
+            )
+            return True
+        try:
+            finished = job.step(self.mapper)
+        except Exception as exc:  # the future carries it to the transport
+            cmd.future.set_exception(exc)
+            return True
+        if finished:
+            self.version = self.mapper.map_version
+        return finished
 
     def execute_batch(self, cmds: list[Command]) -> None:
         """Answer SDF queries (without gradient) by one evaluation at their concatenated points

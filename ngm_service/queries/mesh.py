@@ -122,11 +122,15 @@ def extract_mesh_steps(
     bounds: np.ndarray | None = None,
     cache: MeshCache | None = None,
     seen_fn: SeenFn | None = None,
+    unit_s: float | None = None,
 ) -> Generator[None, None, MeshResult]:
     """:func:`extract_mesh` as a generator that yields after every ``cfg.mesh_blocks_per_step``
     blocks (the engine serves fast queries in between) and returns the ``MeshResult``.
 
-    Fields marked dirty while it runs stay dirty for the next extraction.
+    With ``unit_s``, the batches are sized from the ones before (the first holds
+    ``FIRST_BATCH_BLOCKS``) to take about ``unit_s`` each, never more than
+    ``cfg.mesh_blocks_per_step``, and the set-up (candidate blocks) and the weld are units of
+    their own. Fields marked dirty while it runs stay dirty for the next extraction.
     """
     t0 = time.perf_counter()
     voxel = float(voxel_size_m or cfg.mesh_voxel_size_m)
@@ -155,14 +159,25 @@ def extract_mesh_steps(
     kept = {k: cache.blocks[k] for k, t in zip(keys, todo, strict=True) if not t}
     compute = blocks[todo]
     cmasks = None if masks is None else masks[todo]
-    for start in range(0, len(compute), cfg.mesh_blocks_per_step):
-        part = slice(start, start + cfg.mesh_blocks_per_step)
+    most = cfg.mesh_blocks_per_step
+    n = most if unit_s is None else min(most, FIRST_BATCH_BLOCKS)
+    if unit_s is not None and len(compute):
+        yield
+    start, worst_s = 0, 0.0  # the slowest seconds per block of a batch so far
+    while start < len(compute):
+        part = slice(start, start + n)
         batch = compute[part]
         cells = None if cmasks is None else (cmasks[part], sub)
+        t0_batch = time.perf_counter()
         kept.update(
             _compute_blocks(bank, sub_index, cfg, grid, batch, stats, seen_fn, prior_first, cells)
         )
-        if start + cfg.mesh_blocks_per_step < len(compute):
+        start += len(batch)
+        if unit_s is not None:
+            elapsed = time.perf_counter() - t0_batch
+            worst_s = max(worst_s, elapsed / max(1, len(batch)))
+            n = _next_batch(len(batch), elapsed, unit_s, most, worst_s)
+        if start < len(compute) or (unit_s is not None and len(compute)):
             yield
     cache.blocks, cache.centers_W, cache.last_stats = kept, centers, stats
     verts_idx, faces, colors, offsets_m = weld([kept[k] for k in keys])
@@ -176,6 +191,20 @@ def extract_mesh_steps(
         colors=colors,
         extract_s=time.perf_counter() - t0,
     )
+
+
+FIRST_BATCH_BLOCKS = 4
+"""Blocks of the first batch of an extraction sized by time (``unit_s``)."""
+
+
+def _next_batch(n: int, elapsed_s: float, unit_s: float, most: int, worst_s: float) -> int:
+    """Blocks of the next batch for it to take about ``unit_s`` (at most 4x more or fewer, and
+    no more than ``unit_s`` at the slowest seconds per block seen, ``worst_s``)."""
+    target = 4 * n if elapsed_s <= 0 else int(n * unit_s / elapsed_s)
+    target = min(4 * n, max(n // 4, target))
+    if worst_s > 0:
+        target = min(target, int(unit_s / worst_s))
+    return max(1, min(most, target))
 
 
 def _blocks_to_compute(
