@@ -5,7 +5,7 @@ A real service (continuous training on six keyframes of the synthetic room) and 
 loopback Zenoh. Four clients each flood the service with 4M-point SDF queries with gradients
 (each would keep the query thread busy for tens of seconds on a 2-core CPU, longer than the
 query deadline) while a fifth client asks for 1,000 points at 10 Hz: its p50 stays <= 50 ms and
-none of its queries fails. The big queries are answered in chunks with the waiting small queries
+none of its queries times out. The big queries are answered in chunks with the waiting small queries
 first (``engine.sdf_chunks``), and those whose deadline passes are dropped between two chunks.
 """
 
