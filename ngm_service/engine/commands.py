@@ -186,31 +186,6 @@ class EngineStatus:
     warming: bool = False
 
 
-def device_memory_mb(device: str) -> tuple[float, float] | None:
-    """(used, total) memory of a device in MB: GPU memory on cuda, RAM on cpu.
-
-    Args:
-        device: ``cpu``, ``cuda`` or ``cuda:N``.
-
-    Returns:
-        The pair, or None when it cannot be read.
-    """
-    try:
-        if device.startswith("cuda"):
-            import torch
-
-            free, total = torch.cuda.mem_get_info(torch.device(device))
-            return (total - free) / 2**20, total / 2**20
-        info: dict[str, float] = {}
-        with open("/proc/meminfo") as f:
-            for line in f:
-                name, value = line.split(":", 1)
-                info[name] = float(value.split()[0]) / 1024
-        return info["MemTotal"] - info["MemAvailable"], info["MemTotal"]
-    except (OSError, KeyError, ValueError, RuntimeError, IndexError):
-        return None
-
-
 @dataclass(frozen=True)
 class EngineEvent:
     """A change of the map, reported to the ``on_event`` callback (from the worker thread).

@@ -19,12 +19,12 @@ _UNLIMITED = 1 << 60
 """cgroup v1 writes a huge number for "no limit"."""
 
 
-def device_memory_mb(device: str, cgroup_root: Path = CGROUP_ROOT) -> tuple[float, float] | None:
+def device_memory_mb(device: str, cgroup_root: Path | None = None) -> tuple[float, float] | None:
     """(used, total) memory of a device in MiB: GPU memory on cuda, RAM on cpu.
 
     Args:
         device: ``cpu``, ``cuda`` or ``cuda:N``.
-        cgroup_root: The cgroup mount (tests point it elsewhere).
+        cgroup_root: The cgroup mount (default ``CGROUP_ROOT``).
 
     Returns:
         The pair, or None when it cannot be read.
@@ -33,7 +33,7 @@ def device_memory_mb(device: str, cgroup_root: Path = CGROUP_ROOT) -> tuple[floa
         if device.startswith("cuda"):
             return _cuda_mb(device)
         host = _host_mb()
-        limited = _cgroup_mb(cgroup_root)
+        limited = _cgroup_mb(CGROUP_ROOT if cgroup_root is None else cgroup_root)
         if limited is not None and limited[1] < host[1]:
             return limited
         return host

@@ -12,7 +12,6 @@ from __future__ import annotations
 import logging
 import queue
 import threading
-from collections.abc import Callable
 from concurrent.futures import Future
 from concurrent.futures import TimeoutError as FutureTimeout
 from pathlib import Path
@@ -36,6 +35,7 @@ from ngm_service.engine.commands import (
 from ngm_service.engine.config import EngineConfig
 from ngm_service.engine.journal import Journal
 from ngm_service.engine.map_lock import MapLock
+from ngm_service.engine.mesh_bytes import MeshEncoder, encode_mesh
 from ngm_service.engine.periodic_save import PeriodicSave
 from ngm_service.engine.query_thread import QueryThread
 from ngm_service.engine.slow_jobs import check_cost, mesh_cells
@@ -45,11 +45,8 @@ from ngm_service.storage.config import StorageConfig
 
 logger = logging.getLogger(__name__)
 
-_EMPTY_PLY = (
-    b"ply\nformat binary_little_endian 1.0\nelement vertex 0\nproperty float x\n"
-    b"property float y\nproperty float z\nelement face 0\n"
-    b"property list uchar int vertex_indices\nend_header\n"
-)
+MEMORY_CHECK_S = 0.5
+"""Longest age of the memory reading a keyframe is admitted on."""
 
 
 class MappingEngine:
@@ -83,13 +80,12 @@ class MappingEngine:
         device: str = "cpu",
         data_dir: Path | None = None,
         on_event: EventCallback | None = None,
-        mesh_encoder: Callable[[MeshResult, str], bytes] | None = None,
+        mesh_encoder: MeshEncoder | None = None,
         config_hash: str = "",
         storage: StorageConfig | None = None,
     ) -> None:
         self.cfg = cfg
         self._mesh_encoder = mesh_encoder
-        self._config_hash = config_hash
         storage = storage or StorageConfig()
         self._journal = (
             Journal(data_dir, storage, config_hash, log_ingest=cfg.journal)
@@ -118,15 +114,7 @@ class MappingEngine:
             concurrent_queries=cfg.query_thread,
         )
         self._queries = (
-            QueryThread(
-                self._worker,
-                self._lanes,
-                lock,
-                cfg.query_batch_points,
-                cfg.query_chunk_points,
-                cfg.query_unit_s,
-                cfg.query_bulk_share,
-            )
+            QueryThread.from_config(self._worker, self._lanes, lock, cfg)
             if cfg.query_thread
             else None
         )
@@ -253,9 +241,10 @@ class MappingEngine:
         if isinstance(cmd, SetFramePose):
             self._lanes.put_frame(cmd)
             return cmd.future
-        warning = self._worker.memory_warning
-        if warning is not None and isinstance(cmd, IngestKeyframe):
-            raise Overloaded(warning)  # BUSY now rather than out of memory later
+        if isinstance(cmd, IngestKeyframe):  # BUSY now rather than out of memory later
+            self._worker.check_memory_if_older(MEMORY_CHECK_S)
+            if self._worker.memory_warning is not None:
+                raise Overloaded(self._worker.memory_warning)
         if cmd.lane is Lane.SLOW:  # refuse what would hold the worker for minutes
             check_cost(self._worker.mapper, cmd, self.cfg, self._worker.spheres)
         if cmd.lane is not Lane.INGEST:
@@ -291,11 +280,7 @@ class MappingEngine:
         Raises:
             NotReady: No mesh encoder was configured.
         """
-        if self._mesh_encoder is None:
-            raise NotReady("this engine has no mesh encoder")
-        if len(mesh.vertices_W) == 0 and fmt == "ply":
-            return _EMPTY_PLY  # an empty map (trimesh cannot export zero vertices with colours)
-        return self._mesh_encoder(mesh, fmt)
+        return encode_mesh(self._mesh_encoder, mesh, fmt)
 
     def depths(self) -> QueueDepths:
         """Commands waiting per lane (any thread)."""
@@ -354,13 +339,7 @@ class MappingEngine:
 
         mapper = self._worker.mapper
         try:
-            replayed = restore_map(
-                self._journal.data_dir,
-                mapper,
-                self._admission.ledger,
-                wal=self._journal.wal,
-                config_hash=self._config_hash,
-            )
+            replayed = restore_map(self._journal, mapper, self._admission.ledger)
         finally:
             self._admission.image_size.seed(mapper)
         if mapper.keyframe_ids():

@@ -53,7 +53,7 @@ class Journal:
         self.data_dir = data_dir
         self.storage = storage
         self.checkpoint_dir = checkpoint_dir(data_dir)
-        self._config_hash = config_hash
+        self.config_hash = config_hash
         self.wal = (
             WriteAheadLog(wal_dir(data_dir), segment_max_bytes=storage.wal_segment_max_bytes)
             if log_ingest
@@ -125,7 +125,7 @@ class Journal:
                 self.checkpoint_dir,
                 state,
                 wal_position=position,
-                config_hash=self._config_hash,
+                config_hash=self.config_hash,
                 schema_version=CHECKPOINT_SCHEMA,
                 keep=self.storage.checkpoints_kept,
             )

@@ -79,6 +79,12 @@ class QueryThread:
         self._chunk_due_s = float("-inf")  # the next chunk waits for small queries till then
         self._thread: threading.Thread | None = None
 
+    @classmethod
+    def from_config(cls, worker: Worker, lanes: Lanes, lock: MapLock, cfg: Any) -> QueryThread:
+        """The query thread of an engine with ``EngineConfig`` ``cfg``."""
+        return cls(worker, lanes, lock, cfg.query_batch_points, cfg.query_chunk_points,
+                   cfg.query_unit_s, cfg.query_bulk_share)  # fmt: skip
+
     @property
     def chunked_in_progress(self) -> int:
         """Big SDF queries started and not answered yet (any thread)."""

@@ -3,17 +3,15 @@
 from __future__ import annotations
 
 import logging
-from pathlib import Path
 from typing import Any
 
+from ngm_service.engine.journal import Journal
 from ngm_service.engine.ledger import IngestLedger
 
 logger = logging.getLogger(__name__)
 
 
-def restore_map(
-    data_dir: Path, mapper: Any, ledger: IngestLedger, *, wal: Any, config_hash: str
-) -> int:
+def restore_map(journal: Journal, mapper: Any, ledger: IngestLedger) -> int:
     """Load the newest valid checkpoint into ``mapper`` and apply the log records after it.
 
     A damaged newest checkpoint is skipped with a warning naming the file, and the previous
@@ -21,15 +19,14 @@ def restore_map(
     restored is marked in ``ledger`` so that resends are acknowledged as duplicates.
 
     Args:
-        data_dir: The service's data dir.
+        journal: The data dir's log (None inside: checkpoints only) and settings hash.
         mapper: The (empty) map to fill.
         ledger: The engine's ingest ledger.
-        wal: The write-ahead log the engine will append to (None: checkpoints only).
-        config_hash: Hash of the current settings (a mismatch is warned about).
 
     Returns:
         How many logged records were replayed after the checkpoint.
     """
+    data_dir, wal, config_hash = journal.data_dir, journal.wal, journal.config_hash
     from ngm_service.storage.recovery import recover
 
     state = recover(data_dir, wal=wal)

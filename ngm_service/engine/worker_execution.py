@@ -24,8 +24,8 @@ from ngm_service.engine.commands import (
     ResetMap,
     SaveMap,
     SetFramePose,
-    device_memory_mb,
 )
+from ngm_service.engine.device_memory import device_memory_mb
 
 # the worker's messages keep one logger name, whichever of its modules writes them
 logger = logging.getLogger("ngm_service.engine.worker")
@@ -119,8 +119,16 @@ class CommandExecution:
             return None
         raise TypeError(f"not an ingest command: {type(cmd).__name__}")
 
+    def check_memory_if_older(self, max_age_s: float) -> None:
+        """``check_memory`` unless it ran within ``max_age_s`` (any thread: before an ingest
+        is admitted, so that the guard sees memory others took since the last keyframe)."""
+        if time.monotonic() - getattr(self, "_memory_checked_s", float("-inf")) >= max_age_s:
+            self.check_memory()
+
     def check_memory(self) -> None:
-        """Refresh ``memory_warning``: set while the device is above its high-water mark."""
+        """Refresh ``memory_warning``: set while the device (on CPU: the container's cgroup
+        limit when tighter than the host's RAM) is above its high-water mark."""
+        self._memory_checked_s = time.monotonic()
         mem = device_memory_mb(self.device)
         if mem is None or mem[1] <= 0 or mem[0] / mem[1] < self._cfg.memory_high_water:
             self.memory_warning = None

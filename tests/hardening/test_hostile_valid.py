@@ -2,11 +2,12 @@
 derived from the schema decoder), through the client against a real service.
 
 Refused with INVALID_REQUEST naming the field: rotations off by more than the tolerance,
-reflections, an SDF query one point over the limit. Accepted and served: rotations within the
-tolerance, a keyframe 100 km away, a keyframe without valid depth, an SDF query at the limit,
-an empty graph update, a mesh of an empty box, a 1x1 render. A 1x1 image in a map of 64x48
-keyframes is refused naming the image size (a map's keyframe store holds one size). Afterwards
-the map near the first keyframes answers as before and the service still serves.
+reflections, a keyframe beyond 100 km, an SDF query one point over the limit. Accepted and
+served: rotations within the tolerance, a keyframe 90 km away, a keyframe without valid depth,
+an SDF query at the limit, an empty graph update, a mesh of an empty box, a 1x1 render. A 1x1
+image in a map of 64x48 keyframes is refused naming the image size (a map's keyframe store
+holds one size). Afterwards the map near the first keyframes answers as before and the service
+still serves.
 """
 
 from __future__ import annotations
@@ -75,7 +76,11 @@ def test_extreme_but_valid_requests_are_served(ngm, frames) -> None:
     before = ngm.sdf(probes)
     fields = ngm.status().fields
     far = f.T_W_C @ _rot_z(30.0)
-    far[:3, 3] += [1e5, 0.0, 0.0]
+    beyond = far.copy()
+    beyond[:3, 3] += [1.01e5, 0.0, 0.0]
+    with pytest.raises(NgmInvalidRequest, match="translation"):  # beyond MAX_TRANSLATION_M
+        _send(ngm, 20, f, beyond)
+    far[:3, 3] += [9e4, 0.0, 0.0]  # 90 km: the farthest a local map's pose may be
     assert not _send(ngm, 20, f, far).duplicate
     K = f.intrinsics
     one = {"fx": K.fx / K.width, "fy": K.fy / K.height, "cx": 0.5, "cy": 0.5}

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from ngm_client import NgmBusy, NgmClient
-from ngm_service.engine.commands import device_memory_mb
+from ngm_service.engine.device_memory import device_memory_mb
 
 
 def test_keyframes_busy_near_device_memory(make_service: Any, zrouter: str, frames: list) -> None:
