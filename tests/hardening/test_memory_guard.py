@@ -6,6 +6,7 @@ once: a keyframe is refused with BUSY, status carries a warning, and queries sti
 
 from __future__ import annotations
 
+import time
 from typing import Any
 
 import numpy as np
@@ -38,3 +39,25 @@ def test_no_warning_below_high_water(make_service: Any, zrouter: str) -> None:
 def test_device_memory_reads_cpu() -> None:
     used, total = device_memory_mb("cpu") or (0.0, 0.0)
     assert 0 < used < total
+
+
+def test_the_guard_reads_the_cgroup_before_each_keyframe(
+    make_service: Any, zrouter: str, frames: list, tmp_path: Any, monkeypatch: Any
+) -> None:
+    """A container near its cgroup limit refuses the next keyframe, however much RAM the
+    host has and although the last keyframe's own check saw room."""
+    from ngm_service.engine import device_memory
+
+    (tmp_path / "memory.max").write_text(str(1 << 30))
+    current = tmp_path / "memory.current"
+    current.write_text(str(100 << 20))
+    monkeypatch.setattr(device_memory, "CGROUP_ROOT", tmp_path)
+    make_service(engine={"memory_high_water": 0.9})
+    f = frames[0]
+    with NgmClient.connect(zrouter, timeout_s=20.0, ingest_retries=1) as ngm:
+        ngm.wait_until_ready(30.0)
+        assert not ngm.add_keyframe(0, f.rgb, f.depth_m, f.intrinsics, f.T_W_C).duplicate
+        current.write_text(str(980 << 20))  # something else in the container took the rest
+        time.sleep(0.6)
+        with pytest.raises(NgmBusy, match=r"980 of 1024 MB"):
+            ngm.add_keyframe(1, f.rgb, f.depth_m, f.intrinsics, f.T_W_C)
