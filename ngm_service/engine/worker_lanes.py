@@ -13,7 +13,7 @@ import time
 from contextlib import nullcontext
 
 from ngm_service.core.errors import DeadlineExceeded, NotReady
-from ngm_service.engine.commands import IngestKeyframe
+from ngm_service.engine.commands import IngestKeyframe, SaveMap
 from ngm_service.engine.slow_jobs import check_cost, slow_job
 
 # the worker's messages keep one logger name, whichever of its modules writes them
@@ -137,9 +137,11 @@ class LaneService:
         except queue.Empty:
             return frame is not None
         # A mapper with a write guard holds the lock itself, only around the short changes of
-        # a keyframe's ingest (its back-projection and field planning take longer).
+        # a keyframe's ingest (its back-projection and field planning take longer). A save
+        # changes nothing: this thread is the map's only writer, so queries go on while it
+        # writes (the soak's 1.8 GB checkpoints held them for 5 s under the write lock).
         own_guard = isinstance(cmd, IngestKeyframe) and getattr(self.mapper, "write_guard", None)
-        with nullcontext() if own_guard else self.map_lock.write():
+        with nullcontext() if own_guard or isinstance(cmd, SaveMap) else self.map_lock.write():
             self._execute(cmd, self._run_ingest)
         self.refresh_spheres()
         return True

@@ -74,3 +74,37 @@ def test_periodic_checkpoints_are_pruned_and_the_log_compacted(
     assert ngm.status().keyframes == 40
     assert all(ngm.add_keyframe(i, *_keyframe(i)).duplicate for i in (0, 17, 39))
     ngm.close()
+
+
+@pytest.mark.timeout(120)
+def test_queries_go_on_while_a_checkpoint_is_written(
+    make_service: Any, zrouter: str, tmp_path: Path
+) -> None:
+    """A save takes no write lock (the worker, the map's only writer, is busy saving): an SDF
+    query during a slow save answers at once. Under the write lock the soak's 1.8 GB
+    checkpoints held every query for 5 s."""
+    import threading
+
+    svc = make_service(engine=ENGINE, storage={"data_dir": str(tmp_path / "data")})
+    ngm = NgmClient.connect(zrouter, timeout_s=30.0)
+    ngm.wait_until_ready(30.0)
+    ngm.add_keyframe(0, *_keyframe(0))
+    while ngm.status().keyframes < 1:
+        time.sleep(0.05)
+    mapper = svc.engine.mapper
+    real = mapper.state_dict
+
+    def slow_state_dict() -> Any:
+        time.sleep(2.0)  # a map of thousands of keyframes
+        return real()
+
+    mapper.state_dict = slow_state_dict
+    saver = threading.Thread(target=ngm.save)
+    saver.start()
+    time.sleep(0.3)  # the save is running
+    t0 = time.perf_counter()
+    ngm.sdf(np.zeros((1000, 3), np.float32))
+    took = time.perf_counter() - t0
+    saver.join(30.0)
+    assert took < 1.0, f"an SDF query waited {took:.2f} s for a checkpoint"
+    ngm.close()
