@@ -52,8 +52,9 @@ def test_two_writers_the_second_gets_conflict_never_a_mixed_graph(
         _send(b, 10, frames)
     with pytest.raises(NgmConflict, match="written by 'front-a'"):
         b.update_graph(5, {0: np.eye(4)})
-    _until(lambda: a.status().keyframes == 2)
-    assert a.status().last_graph_seq == 1
+    _until(lambda: a.status().keyframes == 2 and a.status().last_graph_seq == 1)
+    time.sleep(0.3)  # acked on accept: anything of front-b's would be applied by now
+    assert a.status().keyframes == 2 and a.status().last_graph_seq == 1
 
     time.sleep(HOLD_S + 0.5)  # idle, but its token is up: still its map
     with pytest.raises(NgmConflict):
