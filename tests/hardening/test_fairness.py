@@ -19,6 +19,8 @@ import numpy as np
 import pytest
 
 from ngm_client import NgmClient, NgmError
+from ngm_service.app import start_service
+from tests.conftest import tiny_settings
 from tests.hardening.load_probe import Probe, build_map, p50_ms, wait_for
 
 FLOOD_POINTS = 4_000_000
@@ -31,16 +33,20 @@ that is not what this test measures."""
 
 
 @pytest.fixture
-def served(make_service, zrouter: str, frames: list[Any]):
-    svc = make_service()
-    client = NgmClient.connect(zrouter, timeout_s=30.0)
+def served(frames: list[Any]):
+    # the default deployment: the service's own embedded router, each client on its own link
+    # (behind a separate router the four 48 MB queries could also congest the service's link)
+    transport = {"mode": "router", "listen": ["tcp/127.0.0.1:0"], "connect": []}
+    svc = start_service(tiny_settings("tcp/127.0.0.1:1", transport=transport))
+    client = NgmClient.connect(svc.endpoint, timeout_s=30.0)
     client.wait_until_ready(60.0)
     build_map(client, frames, svc)
     yield svc, client
     client.close()
+    svc.close()
 
 
-def test_fairness_small_sdf_queries_go_first_under_a_4m_point_flood(served, zrouter, frames):
+def test_fairness_small_sdf_queries_go_first_under_a_4m_point_flood(served, frames):
     svc, _ = served
     center = frames[0].T_W_C[:3, 3]
     rng = np.random.default_rng(0)
@@ -48,7 +54,7 @@ def test_fairness_small_sdf_queries_go_first_under_a_4m_point_flood(served, zrou
     stop = threading.Event()
     answered, errors = [0] * FLOODERS, [0] * FLOODERS
     kinds: set[str] = set()
-    flooders = [NgmClient.connect(zrouter, timeout_s=30.0) for _ in range(FLOODERS)]
+    flooders = [NgmClient.connect(svc.endpoint, timeout_s=30.0) for _ in range(FLOODERS)]
 
     def flood(i: int) -> None:
         while not stop.is_set():
@@ -59,7 +65,7 @@ def test_fairness_small_sdf_queries_go_first_under_a_4m_point_flood(served, zrou
                 errors[i] += 1
                 kinds.add(type(exc).__name__)
 
-    planner = NgmClient.connect(zrouter, timeout_s=10.0)
+    planner = NgmClient.connect(svc.endpoint, timeout_s=10.0)
     threads = [threading.Thread(target=flood, args=(i,), daemon=True) for i in range(FLOODERS)]
     try:
         with Probe(planner, center) as probe:
