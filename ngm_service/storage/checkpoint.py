@@ -217,17 +217,34 @@ def list_checkpoints(directory: Path | str) -> list[CheckpointMeta]:
 
 
 def oldest_retained_position(directory: Path | str) -> Position | None:
-    """Smallest log position of the verifying checkpoints: the log before it is not needed
-    by any of them (the most `WriteAheadLog.compact` may remove); None if none has one."""
-    positions = [m.wal_position for m in list_checkpoints(directory) if m.wal_position]
+    """Smallest log position of the checkpoints whose header reads: the log before it is not
+    needed by any of them (the most `WriteAheadLog.compact` may remove); None if none has one.
+
+    Only the headers are read (this runs after every save, and a map's checkpoints can be
+    gigabytes); one whose payload is damaged still counts, which can only keep more log."""
+    positions = []
+    for path in _checkpoint_paths(Path(directory)):
+        try:
+            with path.open("rb") as file:
+                meta, _ = _parse_head(path, file.read(_HEAD_MAX))
+        except (OSError, CheckpointError):
+            continue
+        if meta.wal_position is not None:
+            positions.append(meta.wal_position)
     return min(positions, default=None)
 
 
-def _read_verified(path: Path) -> tuple[CheckpointMeta, memoryview]:
-    try:
-        data = path.read_bytes()
-    except OSError as exc:
-        raise CheckpointError(f"unreadable: {exc}") from exc
+_HEAD_MAX = len(CHECKPOINT_MAGIC) + _U32.size + _MAX_META_BYTES
+"""Most bytes before a checkpoint's payload."""
+
+
+def _parse_head(path: Path, data: bytes) -> tuple[CheckpointMeta, int]:
+    """The metadata at the start of ``data`` (a checkpoint file, or its first bytes) and
+    where the payload starts.
+
+    Raises:
+        CheckpointError: Not a v1 checkpoint, or a truncated or bad header.
+    """
     if not data.startswith(CHECKPOINT_MAGIC):
         raise CheckpointError("not an NGM-CKPT v1 file")
     start = len(CHECKPOINT_MAGIC) + _U32.size
@@ -236,9 +253,17 @@ def _read_verified(path: Path) -> tuple[CheckpointMeta, memoryview]:
     head_end = start + _U32.unpack_from(data, len(CHECKPOINT_MAGIC))[0]
     try:
         raw = json.loads(data[start:head_end])
-        meta = _meta_from_json(path, raw)
+        return _meta_from_json(path, raw), head_end
     except (ValueError, KeyError, TypeError) as exc:
         raise CheckpointError(f"bad metadata: {exc}") from exc
+
+
+def _read_verified(path: Path) -> tuple[CheckpointMeta, memoryview]:
+    try:
+        data = path.read_bytes()
+    except OSError as exc:
+        raise CheckpointError(f"unreadable: {exc}") from exc
+    meta, head_end = _parse_head(path, data)
     payload = memoryview(data)[head_end:]  # no copy of a possibly large payload
     if len(payload) != meta.payload_bytes:
         raise CheckpointError(f"payload is {len(payload)} bytes, header says {meta.payload_bytes}")
