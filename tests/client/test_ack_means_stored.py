@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 
 from ngm_client import NgmClient, NgmInvalidRequest
+from tests.hardening.load_probe import wait_for
 
 
 @pytest.fixture
@@ -21,13 +22,6 @@ def ngm(make_service, zrouter: str) -> Any:
     client.wait_until_ready(30.0)
     yield client
     client.close()
-
-
-def _until(check: Any, timeout_s: float = 20.0) -> None:
-    deadline = time.monotonic() + timeout_s
-    while not check():
-        assert time.monotonic() < deadline, "condition not reached in time"
-        time.sleep(0.05)
 
 
 def test_a_keyframe_of_another_size_is_refused_before_the_ack(ngm, frames) -> None:
@@ -40,13 +34,15 @@ def test_a_keyframe_of_another_size_is_refused_before_the_ack(ngm, frames) -> No
         ngm.add_keyframe(1, rgb, depth, big, f.T_W_C)
     g = frames[1]
     assert not ngm.add_keyframe(2, g.rgb, g.depth_m, g.intrinsics, g.T_W_C).duplicate
-    _until(lambda: ngm.status().keyframes == 2)  # 0 and 2 stored, 1 never acknowledged
+    wait_for(
+        lambda: ngm.status().keyframes == 2, 20.0, "the keyframes to be stored"
+    )  # 0 and 2 stored, 1 never acknowledged
     time.sleep(0.3)
     assert ngm.status().keyframes == 2
     ngm.reset()  # a reset map takes a new resolution
-    _until(lambda: ngm.status().keyframes == 0)
+    wait_for(lambda: ngm.status().keyframes == 0, 20.0, "the reset")
     assert not ngm.add_keyframe(3, rgb, depth, big, f.T_W_C).duplicate
-    _until(lambda: ngm.status().keyframes == 1)
+    wait_for(lambda: ngm.status().keyframes == 1, 20.0, "the keyframes to be stored")
 
 
 def test_degenerate_render_is_refused_at_once(ngm, frames) -> None:

@@ -17,7 +17,6 @@ from __future__ import annotations
 import os
 import random
 import signal
-import socket
 import subprocess
 import sys
 import threading
@@ -30,30 +29,20 @@ import pytest
 import yaml
 
 from ngm_client import NgmClient, NgmError, NgmTimeout, NgmUnavailable
+from ngm_service.transport.service_process import free_loopback_port
+from tests.hardening.serve_config import serve_config
 
 CYCLES = int(os.environ.get("NGM_CRASH_CYCLES", "3"))
 SEED = int(os.environ.get("NGM_CRASH_SEED", "7"))
 START_TIMEOUT_S = 90.0
-CONFIG = {
-    "device": "cpu",
-    "torch_threads": 1,
-    "map": {"encoding": {"compile": "off"}},
-    "training": {"iterations_per_frame": 2, "fields_per_step": 2, "rays_per_field": 64},
-    "engine": {"status_interval_s": 60.0},
-}
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
+CONFIG = serve_config(iterations_per_frame=2)
 
 
 class Server:
     """One ``ngm-service serve`` subprocess on a fresh loopback port."""
 
     def __init__(self, config: Path, data_dir: Path, log: Path) -> None:
-        self.endpoint = f"tcp/127.0.0.1:{_free_port()}"
+        self.endpoint = f"tcp/127.0.0.1:{free_loopback_port()}"
         args = ["--config", str(config), "--data-dir", str(data_dir), "--mode", "lockstep"]
         cmd = [sys.executable, "-m", "ngm_service", "serve", *args, "--listen", self.endpoint]
         self._log = log.open("ab")

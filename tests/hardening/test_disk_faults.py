@@ -15,7 +15,6 @@ from __future__ import annotations
 import errno
 import logging
 import os
-import time
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
@@ -25,6 +24,7 @@ import numpy as np
 import pytest
 
 from ngm_client import NgmClient, NgmStorageFailed
+from tests.hardening.load_probe import wait_for
 
 ENGINE = {"mode": "continuous", "ack": "accepted", "checkpoint_on_shutdown": False}
 
@@ -68,13 +68,6 @@ def _send(ngm: NgmClient, kid: int, frames: list[Any]) -> Any:
     return ngm.add_keyframe(kid, f.rgb, f.depth_m, f.intrinsics, f.T_W_C)
 
 
-def _until(check: Any, timeout_s: float = 30.0) -> None:
-    deadline = time.monotonic() + timeout_s
-    while not check():
-        assert time.monotonic() < deadline, "condition not reached in time"
-        time.sleep(0.05)
-
-
 @pytest.fixture
 def client(zrouter: str) -> Iterator[NgmClient]:
     # one attempt per call: the test sees each refusal instead of the client's retries
@@ -92,7 +85,7 @@ def test_enospc_refuses_keyframes_and_saves_then_resumes(
     client.wait_until_ready(30.0)
     for kid in range(3):
         assert not _send(client, kid, frames).duplicate
-    _until(lambda: client.status().keyframes == 3)
+    wait_for(lambda: client.status().keyframes == 3, 30.0, "the keyframes to be stored")
     first_checkpoint = data / "checkpoints" / client.save().detail  # a name, not a path
     probe = np.array([[0.0, 0.0, 1.0], [0.5, 0.2, 2.0]], np.float32)
 
@@ -110,7 +103,7 @@ def test_enospc_refuses_keyframes_and_saves_then_resumes(
 
     for kid in (3, 4):  # space is back: the refused keyframes are stored now, once
         assert not _send(client, kid, frames).duplicate
-    _until(lambda: client.status().keyframes == 5)
+    wait_for(lambda: client.status().keyframes == 5, 30.0, "the keyframes to be stored")
     assert _send(client, 3, frames).duplicate
     svc.close()
 
@@ -146,9 +139,11 @@ def test_corrupt_checkpoint_starts_from_the_previous_plus_the_log(
     for kid in range(6):
         assert not _send(client, kid, frames).duplicate
         if kid in (1, 3):
-            _until(lambda n=kid + 1: client.status().keyframes == n)
+            wait_for(
+                lambda n=kid + 1: client.status().keyframes == n, 30.0, "the keyframes to be stored"
+            )
             client.save()
-    _until(lambda: client.status().keyframes == 6)
+    wait_for(lambda: client.status().keyframes == 6, 30.0, "the keyframes to be stored")
     svc.close()
     checkpoints = sorted((data / "checkpoints").glob("ckpt-*.ngmc"))
     assert len(checkpoints) == 2

@@ -20,14 +20,9 @@ import pytest
 from ngm_client import NgmClient
 from ngm_schemas import ENCODING, ErrorCode, ErrorReply, MapKeys, decode
 from ngm_service.transport.service_process import ServiceProcess
+from tests.hardening.serve_config import serve_config
 
-CONFIG = {
-    "device": "cpu",
-    "torch_threads": 1,
-    "map": {"encoding": {"compile": "off"}},
-    "training": {"iterations_per_frame": 1, "fields_per_step": 2, "rays_per_field": 64},
-    "engine": {"status_interval_s": 60.0},
-}
+CONFIG = serve_config()
 
 
 def _rss_mb(pid: int) -> float:

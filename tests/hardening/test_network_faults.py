@@ -45,6 +45,8 @@ from ngm_client import NgmClient, NgmError, NgmUnavailable
 from ngm_schemas import Ack
 from ngm_service.storage.recovery import wal_dir
 from ngm_service.storage.wal import WriteAheadLog
+from ngm_service.transport.service_process import free_loopback_port
+from tests.hardening.serve_config import serve_config
 
 N_KEYFRAMES = 40
 GRAPH_EVERY = 5
@@ -52,13 +54,7 @@ FAULT_AFTER = 12  # acknowledged keyframes before the fault hits (not next to a 
 PARTITION_S = 10.0
 REPLIES_LOST_S = 0.5  # the partition's first part: requests get through, replies do not
 START_TIMEOUT_S = 60.0
-CONFIG = {
-    "device": "cpu",
-    "torch_threads": 1,
-    "map": {"encoding": {"compile": "off"}},
-    "training": {"iterations_per_frame": 1, "fields_per_step": 2, "rays_per_field": 64},
-    "engine": {"status_interval_s": 60.0},
-}
+CONFIG = serve_config()
 ROUTER = """
 import json, sys, time, zenoh
 cfg = zenoh.Config()
@@ -71,12 +67,6 @@ print("ready", flush=True)
 while True:
     time.sleep(3600)
 """
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def _endpoint(port: int) -> str:
@@ -424,7 +414,7 @@ def test_service_restart_mid_ingest_loses_and_doubles_nothing(
     """SIGKILL the service (its own router) mid-stream, start it again on the same port and
     data dir; the default 30 s budget rides it out."""
     data_dir, log = tmp_path / "data", tmp_path / "serve.log"
-    endpoint = _endpoint(_free_port())
+    endpoint = _endpoint(free_loopback_port())
     procs.append(serve(config, data_dir, log, listen=endpoint))
     ngm = _connect(endpoint, timeout_s=10.0)
     try:
@@ -449,7 +439,7 @@ def test_router_restart_mid_ingest_loses_and_doubles_nothing(
     """A separate router that both the service (client mode) and the front-end joined is
     SIGKILLed mid-stream and started again on the same port 1 s later."""
     data_dir, log = tmp_path / "data", tmp_path / "serve.log"
-    endpoint = _endpoint(_free_port())
+    endpoint = _endpoint(free_loopback_port())
     procs.append(router(endpoint, tmp_path / "router.log"))
     procs.append(serve(config, data_dir, log, connect=endpoint))
     ngm = _connect(endpoint, timeout_s=10.0)
@@ -479,7 +469,7 @@ def test_partition_10s_mid_ingest_every_failure_reported(
     ones not acknowledged: each is either missing from the log or logged (the link broke
     before the ack came back), and resending it stores it, or is answered duplicate."""
     data_dir, log = tmp_path / "data", tmp_path / "serve.log"
-    service_port = _free_port()
+    service_port = free_loopback_port()
     procs.append(serve(config, data_dir, log, listen=_endpoint(service_port)))
     _connect(_endpoint(service_port)).close()  # the service is up before the proxy is used
     proxy = Proxy(service_port)

@@ -12,7 +12,6 @@ from __future__ import annotations
 import contextlib
 import io
 import json
-import socket
 import time
 from pathlib import Path
 from typing import Any
@@ -25,6 +24,7 @@ from ngm_client import NgmClient, NgmUnavailable
 from ngm_schemas import MapKeys
 from ngm_service.app import start_service
 from ngm_service.cli import main as cli_main
+from ngm_service.transport.service_process import free_loopback_port
 from ngm_service.transport.session import hermetic_config
 from tests.conftest import tiny_settings
 
@@ -136,7 +136,7 @@ def test_role_service_behind_an_external_router(tmp_path: Path, frames: list[Any
     with contextlib.redirect_stdout(buf):
         assert cli_main(["acl", "--config", str(roles)]) == 0
     out.write_text(buf.getvalue())
-    port = _free_port()
+    port = free_loopback_port()
     router = zenoh.open(
         hermetic_config(
             "router",
@@ -176,9 +176,3 @@ def test_role_service_behind_an_external_router(tmp_path: Path, frames: list[Any
 
 def _client_at(endpoint: str, user: str) -> NgmClient:
     return NgmClient.connect(endpoint, user=user, password=USERS[user], timeout_s=3.0)
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])

@@ -20,6 +20,7 @@ import pytest
 from ngm_client import NgmClient, NgmConflict
 from ngm_service.core.errors import Conflict as NgmConflictDomain
 from ngm_service.engine.writer_lease import WriterLease
+from tests.hardening.load_probe import wait_for
 
 HOLD_S = 1.5
 
@@ -27,13 +28,6 @@ HOLD_S = 1.5
 def _send(ngm: NgmClient, kid: int, frames: list[Any]) -> Any:
     f = frames[kid % len(frames)]
     return ngm.add_keyframe(kid, f.rgb, f.depth_m, f.intrinsics, f.T_W_C)
-
-
-def _until(check: Any, timeout_s: float = 20.0) -> None:
-    deadline = time.monotonic() + timeout_s
-    while not check():
-        assert time.monotonic() < deadline, "condition not reached in time"
-        time.sleep(0.05)
 
 
 @pytest.mark.timeout(120)
@@ -52,7 +46,11 @@ def test_two_writers_the_second_gets_conflict_never_a_mixed_graph(
         _send(b, 10, frames)
     with pytest.raises(NgmConflict, match="written by 'front-a'"):
         b.update_graph(5, {0: np.eye(4)})
-    _until(lambda: a.status().keyframes == 2 and a.status().last_graph_seq == 1)
+    wait_for(
+        lambda: a.status().keyframes == 2 and a.status().last_graph_seq == 1,
+        20.0,
+        "the keyframes to be stored",
+    )
     time.sleep(0.3)  # acked on accept: anything of front-b's would be applied by now
     assert a.status().keyframes == 2 and a.status().last_graph_seq == 1
 
@@ -66,7 +64,7 @@ def test_two_writers_the_second_gets_conflict_never_a_mixed_graph(
         _send(b, 10, frames)
     time.sleep(HOLD_S + 0.5)
     assert not _send(b, 10, frames).duplicate  # front-b took the map over
-    _until(lambda: b.status().keyframes == 4)
+    wait_for(lambda: b.status().keyframes == 4, 20.0, "the keyframes to be stored")
 
     a2 = NgmClient(zclient(), writer_id="front-a", timeout_s=30.0)
     with pytest.raises(NgmConflict, match="written by 'front-b'"):
