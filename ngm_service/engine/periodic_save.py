@@ -34,7 +34,6 @@ class PeriodicSave:
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self.saved_version: int | None = None
-        self.failures = 0
 
     def start(self) -> None:
         """Start the thread (the first check is one interval from now)."""
@@ -61,7 +60,6 @@ class PeriodicSave:
         try:
             path = self._save()
         except NgmServiceError as exc:  # disk full, shutting down, busy: try again later
-            self.failures += 1
             logger.warning("periodic checkpoint not written: %s", exc)
             return None
         self.saved_version = version
