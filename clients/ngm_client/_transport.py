@@ -161,8 +161,13 @@ def request(
             target=zenoh.QueryTarget.ALL,
         )
         for candidate in replies:
-            replier = candidate.replier_id  # None: zenoh's own (timeout) error
-            if identity is not None and replier is not None and str(replier.zid) != expected:
+            replier = candidate.replier_id
+            if (
+                identity is not None
+                and replier is not None
+                and str(replier.zid) != expected
+                and not _zenoh_error(candidate)
+            ):
                 identity.refused(key, str(replier.zid))
                 refused += 1
                 continue
@@ -170,6 +175,8 @@ def request(
             break
     except zenoh.ZError as exc:
         raise NgmUnavailable(f"{key}: {exc}") from None
+    if reply is not None and refused and _zenoh_error(reply):
+        reply = None  # other sessions answered, the service never did: not a slow service
     if reply is None:
         if identity is not None and expected is not None:
             identity.forget(expected)  # restarted with a new session id? discover again
@@ -186,6 +193,12 @@ def request(
             raise NgmServerError(f"{key}: unreadable error reply ({exc})") from None
         raise error_from_reply(error_reply, key) from None
     raise NgmTimeout(f"{key}: {err.payload.to_string()[:200]} after {timeout_s:.3g} s") from None
+
+
+def _zenoh_error(reply: zenoh.Reply) -> bool:
+    """An error Zenoh itself made (its query timeout), not a service's answer: it carries no
+    ``ErrorReply`` and may name the router that timed the query out as its replier."""
+    return reply.err is not None and str(reply.err.encoding) != ENCODING
 
 
 def liveliness_present(session: zenoh.Session, key: str, timeout_s: float) -> bool:
