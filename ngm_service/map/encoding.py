@@ -164,6 +164,21 @@ class Encoding(ABC):
             **kw,
         )
 
+    def _constants(self) -> dict[str, Tensor]:
+        """Lattice constants the index maths reads (subclasses add theirs)."""
+        return {}
+
+    def place(self, device: torch.device | str) -> None:
+        """Move the lattice constants to ``device`` once (the bank's), so that the index maths
+        never copies them from the host per call (a synchronous upload each on CUDA)."""
+        for name, value in self._constants().items():
+            setattr(self, name, value.to(device))
+
+    @staticmethod
+    def _on(t: Tensor, device: torch.device) -> Tensor:
+        """``t`` on ``device``; no call at all when it is there already (the usual case)."""
+        return t if t.device == device else t.to(device)
+
     def _encode(self, gather, keep: bool, table: Tensor, u: Tensor, shift: Tensor, *base: Tensor):
         """Index maths then gather: ``(idx, w, feats)`` with ``keep``, else ``feats``."""
         idx, w = self.index_maths(u, shift, base[0] if base else None)

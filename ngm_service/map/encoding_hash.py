@@ -37,6 +37,16 @@ class HashGridEncoding(Encoding):
         # The shift moves points by < 1 cell, so a dense level needs (R + 2)^3 entries.
         self._dense = [bool((r + 2) ** 3 <= T) for r in self._res_np]
         self._primes = [p % T for p in PRIMES]
+        self._dense_t = torch.tensor(self._dense)
+        # Side of the dense grid per level; 0 on hashed levels keeps their (unused) dense
+        # index free of int32 overflow.
+        self._side = torch.tensor(
+            [int(r) + 2 if d else 0 for r, d in zip(self._res_np, self._dense, strict=True)],
+            dtype=torch.int32,
+        )
+
+    def _constants(self) -> dict[str, Tensor]:
+        return {"_res": self._res, "_dense_t": self._dense_t, "_side": self._side}
 
     def shift_init(self, n: int, generator: torch.Generator) -> Tensor:
         # Sub-cell shift per level (in cells), so that fields do not share cell boundaries.
@@ -47,20 +57,14 @@ class HashGridEncoding(Encoding):
     ) -> tuple[list[Tensor], list[Tensor]]:
         B = u.shape[0]
         dev = u.device
-        res = self._res.to(dev)[None, :, None, None]  # [1, L, 1, 1]
+        res = self._on(self._res, dev)[None, :, None, None]  # [1, L, 1, 1]
         x = u.transpose(1, 2)[:, None] * res + self._shift_per_point(shift)  # [B, L, 3, N]
         x0 = torch.floor(x)
         frac = x - x0
         cell = x0.to(torch.int32)
         mask = self.table_size - 1
-        dense = torch.tensor(self._dense, device=dev)[None, :, None]  # [1, L, 1]
-        # Side of the dense grid per level; 0 on hashed levels keeps their (unused) dense
-        # index free of int32 overflow.
-        side = torch.tensor(
-            [int(r) + 2 if d else 0 for r, d in zip(self._res_np, self._dense, strict=True)],
-            dtype=torch.int32,
-            device=dev,
-        )[None, :, None]
+        dense = self._on(self._dense_t, dev)[None, :, None]  # [1, L, 1]
+        side = self._on(self._side, dev)[None, :, None]
         off = self._level_offsets(B, dev, base)  # [B, L, 1 or N]
         idx_c, w_c = [], []
         for corner in range(8):

@@ -45,6 +45,9 @@ class PermutohedralEncoding(Encoding):
         T = self.table_size
         self._primes = [pow(HASH_PRIME, 3 - i, 2**32) % T for i in range(3)]  # k0, k1, k2
 
+    def _constants(self) -> dict[str, Tensor]:
+        return {"_sf": self._sf}
+
     def shift_init(self, n: int, generator: torch.Generator) -> Tensor:
         return torch.randn(n, self.levels, 3, generator=generator) * SHIFT_STD
 
@@ -52,7 +55,7 @@ class PermutohedralEncoding(Encoding):
         self, u: Tensor, shift: Tensor, base: Tensor | None = None
     ) -> tuple[list[Tensor], list[Tensor]]:
         B = u.shape[0]
-        sf = self._sf.to(u.device)
+        sf = self._on(self._sf, u.device)
         u_t = u.transpose(1, 2)  # [B, 3, N]
         sh = self._shift_per_point(shift)  # [B, L, 3, 1 or N]
         c = [(u_t[:, None, i, :] + sh[:, :, i]) * sf[None, :, i, None] for i in range(3)]

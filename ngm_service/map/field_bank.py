@@ -54,6 +54,7 @@ class FieldBank:
         self.truncation_m = float(cfg.truncation_m)
         self.device = torch.device(device)
         self.encoding = make_encoding(cfg.encoding)
+        self.encoding.place(self.device)
         self.hidden_dim = cfg.hidden_dim
         self._gen = torch.Generator().manual_seed(seed)
         self.version = 0
