@@ -48,7 +48,8 @@ from torch import Tensor
 from ngm_service.core.geometry import pixel_rays_C
 from ngm_service.core.protocols import KeyframeSource
 from ngm_service.rendering.rays import sphere_segments, training_samples
-from ngm_service.training.sampling import RayBatch, keyframe_view
+from ngm_service.training.keyframe_tables import KeyframeTables
+from ngm_service.training.sampling import RayBatch
 from ngm_service.training.trainer import Trainer
 
 LOG2_TABLE_SIZE = 16
@@ -155,7 +156,7 @@ class SingleFieldTrainer(Trainer):
         return scene_rays(
             ids,
             self.bank.centers_W()[ids],
-            source,
+            self._keyframes.tables(source),
             self.cfg.rays_per_field,
             self.cfg.uniform_samples,
             self.cfg.depth_samples,
@@ -169,7 +170,7 @@ class SingleFieldTrainer(Trainer):
 def scene_rays(
     field_ids: Tensor,
     centers_W: Tensor,
-    source: KeyframeSource,
+    tables: KeyframeTables,
     n_rays: int,
     n_uniform: int,
     n_depth: int,
@@ -183,7 +184,7 @@ def scene_rays(
     Same points per ray as ``sample_rays`` (uniform over the chord + depth-guided).
     """
     dev = centers_W.device
-    slots, T_W_K, intr, (H, W), depth_lookup = keyframe_view(source, dev, depth_range_m)
+    T_W_K, intr, (H, W) = tables.T_W_K, tables.intr, tables.image_hw
     shape = (1, n_rays)
     k = torch.randint(T_W_K.shape[0], shape, generator=generator, device=dev)
     px = torch.randint(W, shape, generator=generator, device=dev)
@@ -195,8 +196,8 @@ def scene_rays(
     o_W = T_ray[..., :3, 3]
     near, far, hit = sphere_segments(o_W, d_W, centers_W[:, None], radius_m)
     k_flat, pyl, pxl = k.reshape(-1), py.reshape(-1), px.reshape(-1)
-    l_obs = depth_lookup(k_flat, pyl, pxl).view(shape) * norm
-    rgb = source.rgb_at(slots[k_flat.cpu()], pyl.cpu(), pxl.cpu()).to(dev)
+    l_obs = tables.depth_at(k_flat, pyl, pxl, *depth_range_m).view(shape) * norm
+    rgb = tables.rgb_at(k_flat, pyl, pxl)
     l_s = training_samples(near, far, l_obs, n_uniform, n_depth, truncation_m, generator)
     p_W = o_W[:, :, None] + l_s[..., None] * d_W[:, :, None]
     return RayBatch(

@@ -95,8 +95,10 @@ def backproject_depth(
 
 
 def sphere_directions(n: int, generator: torch.Generator | None = None) -> Tensor:
-    """``n`` unit vectors uniform on the sphere (normalised Gaussians), float32 CPU ``[n, 3]``."""
-    d = torch.randn(n, 3, generator=generator)
+    """``n`` unit vectors uniform on the sphere (normalised Gaussians), float32 ``[n, 3]`` on
+    the generator's device (CPU without one)."""
+    dev = generator.device if generator is not None else None
+    d = torch.randn(n, 3, generator=generator, device=dev)
     return d / d.norm(dim=-1, keepdim=True).clamp_min(1e-12)
 
 

@@ -49,3 +49,25 @@ class KeyframeSource(Protocol):
     def rgb_at(self, slots: Tensor, v: Tensor, u: Tensor) -> Tensor:
         """``[M, 3]`` float32 colour in [0, 1] at integer pixels; long indices."""
         ...
+
+    @property
+    def version(self) -> int:
+        """Changes whenever keyframes, poses or image rows change."""
+        ...
+
+    @property
+    def depth_unit_m(self) -> float:
+        """Depth quantum of :meth:`image_tables`' depth; 0 = the depth is float metres."""
+        ...
+
+    def rows(self, slots: Tensor) -> Tensor:
+        """``[K]`` long row of each slot in :meth:`image_tables` (-1: not in memory)."""
+        ...
+
+    def image_tables(self) -> tuple[Tensor, Tensor]:
+        """``(rgb uint8 [R, H, W, 3], depth [R, H, W])`` image rows (read only)."""
+        ...
+
+    def row_generations(self) -> dict[int, int]:
+        """Row -> :attr:`version` of its last write (a device mirror copies changed rows)."""
+        ...

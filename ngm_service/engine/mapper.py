@@ -143,9 +143,7 @@ class Mapper(MapIngest, MapState):
         if len(self.store) == 0:
             return StepReport(touched_field_ids=())
         self.store.read_back_step()  # spilled keyframes take turns (none without a RAM cap)
-        report = self.trainer.step(
-            self.store, self._observed.to(self.bank.device), guard=self.write_guard
-        )
+        report = self.trainer.step(self.store, self._observed, guard=self.write_guard)
         self.iterations += 1
         if report.touched_field_ids:
             self.mesh_cache.mark_dirty(report.touched_field_ids)

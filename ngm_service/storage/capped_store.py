@@ -179,6 +179,7 @@ class CappedKeyframeStore(KeyframeStore):
             self._rgb[rb.row] = torch.from_numpy(rgb).to(self.device)
             self._depth[rb.row] = torch.from_numpy(q).to(self.device)
             self._row[rb.slot] = rb.row
+            self._wrote_row(rb.row)
         return len(loads)
 
     # ---------------------------------------------------------------- inspection
@@ -206,6 +207,10 @@ class CappedKeyframeStore(KeyframeStore):
     def slots(self) -> Tensor:
         """``[K]`` long slots whose images are in RAM now (resident and read back), ascending."""
         return torch.nonzero(self._row >= 0, as_tuple=True)[0]
+
+    def rows(self, slots: Tensor) -> Tensor:
+        """``[K]`` long image row of each slot (-1: its images are on disk only)."""
+        return self._row[slots.cpu()]
 
     def depth_at(self, slots: Tensor, v: Tensor, u: Tensor) -> Tensor:
         """``[M]`` float32 depth in metres at integer pixels of any live slot (0 = missing)."""

@@ -59,10 +59,14 @@ class KeyframeStore:
         self.device = torch.device(device)
         self.depth_unit_m = float(depth_unit_m)
         self._initial = max(1, int(initial_capacity))
+        self.version = 0
+        """Incremented whenever keyframes, poses or image rows change (device mirrors)."""
         self._clear()
 
     def _clear(self) -> None:
         """Forget every keyframe (settings stay)."""
+        self.version += 1
+        self._row_gen: dict[int, int] = {}  # image row -> version of its last write
         self._hw: tuple[int, int] | None = None
         self._slot_of: dict[int, int] = {}
         self.capacity = 0
@@ -122,6 +126,7 @@ class KeyframeStore:
         row = self._image_row(slot, kid)
         self._rgb[row] = rgb.to(self.device)
         self._depth[row] = q.to(self.device)
+        self._wrote_row(row)
         self._ids[slot] = kid
         self._T_W_C[slot] = T_W_C
         self._intr[slot] = intr
@@ -130,6 +135,10 @@ class KeyframeStore:
         self._next_age += 1
         self._slot_of[kid] = slot
         return slot
+
+    def _wrote_row(self, row: int) -> None:
+        self.version += 1
+        self._row_gen[row] = self.version
 
     def _image_row(self, slot: int, kid: int) -> int:
         """Row of the image tensors that holds ``slot``'s images (here: the slot itself)."""
@@ -170,6 +179,7 @@ class KeyframeStore:
         if slot is None:
             raise UnknownKeyframe(f"keyframe {keyframe_id} is not stored")
         self._ids[slot] = -1
+        self.version += 1
 
     def set_pose(self, keyframe_id: int, T_W_C: np.ndarray) -> None:
         """Set the current (graph) pose of a stored keyframe."""
@@ -177,6 +187,7 @@ class KeyframeStore:
         if slot is None:
             raise UnknownKeyframe(f"keyframe {keyframe_id} is not stored")
         self._T_W_C[slot] = torch.from_numpy(np.asarray(T_W_C, np.float64))
+        self.version += 1
 
     def read_back_step(self) -> int:
         """Load spilled keyframes for the next training step; returns how many were read
@@ -257,6 +268,19 @@ class KeyframeStore:
         """``[K, 4]`` float32 ``(fx, fy, cx, cy)``."""
         return self._intr[slots.cpu()]
 
+    def rows(self, slots: Tensor) -> Tensor:
+        """``[K]`` long image row of each slot (here the slot itself)."""
+        return slots
+
+    def image_tables(self) -> tuple[Tensor, Tensor]:
+        """``(rgb uint8 [R, H, W, 3], depth [R, H, W])`` image rows; depth as int16-viewed
+        uint16 quanta of ``depth_unit_m`` (the tensors themselves: do not write them)."""
+        return self._rgb, self._depth
+
+    def row_generations(self) -> dict[int, int]:
+        """Image row -> :attr:`version` of its last write (a mirror copies changed rows)."""
+        return dict(self._row_gen)
+
     def _flat(self, rows: Tensor, v: Tensor, u: Tensor) -> Tensor:
         H, W = self.image_hw
         return ((rows.to(self.device) * H + v.to(self.device)) * W + u.to(self.device)).long()
@@ -311,6 +335,8 @@ class KeyframeStore:
         self._age[:n] = d["age"] if "age" in d else torch.arange(n)
         self._next_age = int(self._age[:n].max()) + 1
         self._slot_of = {int(k): i for i, k in enumerate(d["ids"].tolist())}
+        for row in range(n):
+            self._wrote_row(row)
 
 
 def _pad(t: Tensor, n: int, fill: float = 0) -> Tensor:

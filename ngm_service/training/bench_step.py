@@ -69,6 +69,17 @@ class ArraySource:
         )
         self._ids = torch.tensor([k.keyframe_id for k in keyframes])
         self.image_hw = tuple(self._depth.shape[1:])
+        self.version = 0
+        self.depth_unit_m = 0.0  # float metres
+
+    def rows(self, slots):
+        return slots
+
+    def image_tables(self):
+        return self._rgb, self._depth
+
+    def row_generations(self):
+        return dict.fromkeys(range(len(self._ids)), 0)
 
     def __len__(self) -> int:
         return len(self._ids)

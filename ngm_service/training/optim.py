@@ -48,49 +48,60 @@ class MaskedAdam:
         bank: FieldBank,
         field_ids: Tensor,
         leaves: dict[str, Tensor],
-        rows: Tensor | None = None,
+        valid: Tensor | None = None,
+        *,
+        distinct: bool = True,
     ) -> None:
         """Update the bank rows of ``field_ids`` from the gradients of ``leaves``.
 
         Args:
             bank: Holds parameters, moments and step counts.
-            field_ids: ``[B]`` unique field ids the leaves were gathered for.
+            field_ids: ``[B]`` field ids the leaves were gathered for.
             leaves: name -> ``[B, ...]`` leaf tensors with ``.grad``.
-            rows: Optional ``[b]`` positions in ``field_ids`` to write back (e.g. to skip
-                padding rows); default all.
+            valid: Optional ``[B]`` bool rows to update; the others are written back with
+                their old values bit for bit (a mask, not an index: no host round trip).
+            distinct: ``field_ids`` are distinct. When False (a bank with fewer slots than
+                rows), the valid rows are picked out first (data-dependent, a host sync).
         """
-        if rows is not None:
-            field_ids = field_ids[rows]
-        steps = bank.iterations.index_select(0, field_ids) + 1
+        if valid is not None and not distinct:
+            field_ids, leaves, valid = _valid_rows(field_ids, leaves, valid)
+        done = bank.iterations.index_select(0, field_ids)
+        steps = done + 1 if valid is None else done + valid.to(done.dtype)
         bank.iterations.index_copy_(0, field_ids, steps)
-        named = self._gather(bank, field_ids, leaves, rows)
+        named = self._gather(bank, field_ids, leaves)
         if self._fused:
             try:
-                self._fused_update(named, steps)
+                self._fused_update(named, steps.clamp_min(1))
             except (AttributeError, RuntimeError, TypeError):  # no fused kernel for this device
                 self._fused = False
-                named = self._gather(bank, field_ids, leaves, rows)  # bank rows are untouched
+                named = self._gather(bank, field_ids, leaves)  # bank rows are untouched
         if not self._fused:
-            self._update(named, steps)
+            self._update(named, steps.clamp_min(1))
         for name, p, _, m, v in named:
-            bank.params[name].index_copy_(0, field_ids, p)
-            bank.moments[name][0].index_copy_(0, field_ids, m)
-            bank.moments[name][1].index_copy_(0, field_ids, v)
+            new = (p, m, v)
+            if valid is not None:  # invalid rows: the bank's own values again
+                old = (bank.params[name], *bank.moments[name])
+                new = tuple(
+                    torch.where(_rows_mask(valid, t), t, o.index_select(0, field_ids))
+                    for t, o in zip(new, old, strict=True)
+                )
+            bank.params[name].index_copy_(0, field_ids, new[0])
+            bank.moments[name][0].index_copy_(0, field_ids, new[1])
+            bank.moments[name][1].index_copy_(0, field_ids, new[2])
 
     @staticmethod
-    def _gather(bank: FieldBank, field_ids: Tensor, leaves: dict[str, Tensor], rows) -> list:
+    def _gather(bank: FieldBank, field_ids: Tensor, leaves: dict[str, Tensor]) -> list:
         """``(name, params, grad, exp_avg, exp_avg_sq)`` rows, as fresh copies of the bank's."""
         named = []
         for name, leaf in leaves.items():
             if leaf.grad is None:
                 continue
-            g = leaf.grad if rows is None else leaf.grad[rows]
             m_all, v_all = bank.moments[name]
             named.append(
                 (
                     name,
                     bank.params[name].index_select(0, field_ids),
-                    g.contiguous(),
+                    leaf.grad.contiguous(),
                     m_all.index_select(0, field_ids),
                     v_all.index_select(0, field_ids),
                 )
@@ -135,3 +146,20 @@ class MaskedAdam:
             v.mul_(self.beta2).addcmul_(g, g, value=1 - self.beta2)
             denom = (v.sqrt() / bc2_sqrt.view(shape)).add_(self.eps)
             p.addcdiv_(m, denom * (bc1.view(shape) / self.lr), value=-1.0)
+
+
+def _rows_mask(valid: Tensor, t: Tensor) -> Tensor:
+    """``valid [B]`` shaped to broadcast over ``t [B, ...]``."""
+    return valid.view((-1,) + (1,) * (t.dim() - 1))
+
+
+def _valid_rows(field_ids: Tensor, leaves: dict[str, Tensor], valid: Tensor):
+    """Only the valid rows (ids, leaves with their gradients, mask): repeated ids are safe."""
+    rows = torch.nonzero(valid, as_tuple=True)[0]
+    picked = {}
+    for name, leaf in leaves.items():
+        p = leaf.detach()[rows]
+        if leaf.grad is not None:
+            p.grad = leaf.grad[rows]
+        picked[name] = p
+    return field_ids[rows], picked, None

@@ -16,6 +16,7 @@ from ngm_service.core.types import Intrinsics, StepReport
 from ngm_service.map.config import MapConfig
 from ngm_service.map.field_bank import FieldBank
 from ngm_service.training.config import TrainingConfig
+from ngm_service.training.keyframe_tables import KeyframeMirror
 from ngm_service.training.losses import (
     LOSS_ORDER,
     batch_tensors,
@@ -66,6 +67,8 @@ class Trainer:
         )
         self.steps = 0
         self.last_batch: RayBatch | None = None
+        self._keyframes = KeyframeMirror(self.device)
+        self._sets: tuple | None = None  # _field_sets cache: (key, value)
         enc = bank.cfg.encoding
         self._losses = compiled_loss_vector(
             loss_constants(cfg, bank.truncation_m, map_cfg.geometry_factor),
@@ -80,39 +83,68 @@ class Trainer:
         return c.fields_per_step * c.rays_per_field * (c.uniform_samples + c.depth_samples)
 
     def sample(self, source: KeyframeSource, observed_field_ids: Tensor | None = None):
-        """Fields and rays of the next step, or None when nothing can be trained."""
-        alive = self.bank.alive_ids()
-        if alive.numel() == 0 or len(source) == 0:
+        """Fields and rays of the next step, or None when nothing can be trained.
+
+        Fixed shapes from end to end, on the bank's device: the keyframes come from a device
+        mirror (:class:`KeyframeMirror`), the field draw is ``topk`` over the bank's slots;
+        only a change of the bank, the keyframes or the observed set costs host round trips.
+        """
+        n_alive, observed, n_observed = self._field_sets(observed_field_ids)
+        if n_alive == 0 or len(source) == 0:
             return None
         c = self.cfg
         depth_range = (self.map_cfg.min_depth_m, self.map_cfg.max_depth_m)
-        gen_cpu = self.generator if self.device.type == "cpu" else None
-        dirs = sphere_directions(c.visibility_points, gen_cpu).to(self.device)
+        tables = self._keyframes.tables(source)
+        dirs = sphere_directions(c.visibility_points, self.generator)
         # Twice the candidates, so that fields no keyframe sees are replaced by visible ones.
-        cand, n_obs, k_obs = sample_fields(
-            alive, observed_field_ids, c.fields_per_step, c.observed_fraction, self.generator, 2
-        )
-        vis = visible_fields(
-            self.bank.centers_W()[cand], source, self.bank.radius_m, dirs, depth_range
-        )
-        ids = choose_fields(cand, n_obs, k_obs, vis, c.fields_per_step)
-        if ids.numel() == 0:
-            return None
-        return sample_rays(
-            ids,
-            self.bank.centers_W()[ids],
-            source,
+        draw = sample_fields(
+            self.bank.alive,
+            observed,
+            n_observed,
             c.fields_per_step,
+            c.observed_fraction,
+            self.generator,
+            2,
+        )
+        centers = self.bank.centers_W()
+        vis = visible_fields(
+            centers.index_select(0, draw.slots), tables, self.bank.radius_m, dirs, depth_range
+        )
+        ids, valid = choose_fields(draw, vis, c.fields_per_step)
+        batch = sample_rays(
+            ids,
+            valid,
+            centers.index_select(0, ids),
+            tables,
             c.rays_per_field,
             c.uniform_samples,
             c.depth_samples,
             self.bank.radius_m,
             self.bank.truncation_m,
             depth_range,
-            c.visibility_points,
             self.generator,
-            dirs=dirs,
+            dirs,
         )
+        batch.distinct = draw.slots.shape[0] >= c.fields_per_step
+        return batch
+
+    def _field_sets(self, observed_ids: Tensor | None) -> tuple[int, Tensor | None, int]:
+        """``(live fields, observed mask [C] on the device, live observed fields)``, worked
+        out on the host once per change of the bank or of the observed set."""
+        key = (self.bank.version, self.bank.capacity, observed_ids)
+        cached = self._sets
+        if cached is not None and cached[0][:2] == key[:2] and cached[0][2] is observed_ids:
+            return cached[1]
+        alive = self.bank.alive
+        observed, n_observed = None, 0
+        if observed_ids is not None and observed_ids.numel():
+            observed = torch.zeros_like(alive)
+            observed[observed_ids.to(alive.device)] = True
+            observed &= alive
+            n_observed = int(observed.sum())
+        value = (int(alive.sum()), observed, n_observed)
+        self._sets = (key, value)
+        return value
 
     def step(
         self,
@@ -132,24 +164,34 @@ class Trainer:
             Touched field ids, the weighted losses (floats) and the number of points.
         """
         batch = self.sample(source, observed_field_ids)
-        if batch is None or not bool(batch.field_valid.any()):
+        if batch is None:
             return StepReport(touched_field_ids=(), losses={}, points=0)
         return self.step_on(batch, guard)
 
     def step_on(self, batch: RayBatch, guard: WriteGuard | None = None) -> StepReport:
-        """Forward, backward and optimizer update on a given batch (fixed-batch tests use it)."""
+        """Forward, backward and optimizer update on a given batch (fixed-batch tests use it).
+
+        The rows that are not ``field_valid`` are written back unchanged; the report is the
+        step's one read-back from the device (losses, rows and their validity together).
+        """
         B, R, S = batch.l_s.shape
         leaves = leaf_params(self.bank, batch.field_ids)
         out = self.bank.forward(batch.field_ids, batch.p_W, leaves).reshape(B, R, S, 4)
         losses = self._losses(out, *batch_tensors(batch))  # [5] in LOSS_NAMES order
         losses[-1].backward()
-        rows = torch.nonzero(batch.field_valid, as_tuple=True)[0]
         with (guard or nullcontext)():
-            self.optimizer.step(self.bank, batch.field_ids, leaves, rows)
+            self.optimizer.step(
+                self.bank, batch.field_ids, leaves, batch.field_valid, distinct=batch.distinct
+            )
         self.steps += 1
         self.last_batch = batch
-        values = losses.detach().tolist()
-        touched = tuple(int(i) for i in batch.field_ids[rows].tolist())
+        host = torch.cat(
+            [losses.detach().double(), batch.field_ids.double(), batch.field_valid.double()]
+        ).tolist()
+        values, ids, valid = host[:5], host[5 : 5 + B], host[5 + B :]
+        if not any(valid):
+            return StepReport(touched_field_ids=(), losses={}, points=0)
+        touched = tuple(sorted({int(i) for i, ok in zip(ids, valid, strict=True) if ok}))
         return StepReport(
             touched_field_ids=touched,
             losses=dict(zip(LOSS_NAMES, values, strict=True)),

@@ -71,12 +71,33 @@ def test_unsampled_rows_are_bit_identical() -> None:
     assert bank.iterations.tolist()[:4] == [2, 0, 0, 2]
 
 
-def test_rows_argument_skips_padding() -> None:
+def test_repeated_padding_rows_are_skipped() -> None:
     bank = small_bank()
     ids = torch.tensor([2, 2])  # second row is padding (a repeat)
     before = bank.params["w1"][2].clone()
     leaves = leaf_params(bank, ids)
     loss_of(bank, ids, leaves, torch.rand(2, 16, 3)).backward()
-    MaskedAdam(lr=1e-2).step(bank, ids, leaves, rows=torch.tensor([0]))
+    valid = torch.tensor([True, False])
+    MaskedAdam(lr=1e-2).step(bank, ids, leaves, valid, distinct=False)
     assert int(bank.iterations[2]) == 1
     assert not torch.equal(bank.params["w1"][2], before)
+
+
+def test_invalid_rows_are_written_back_unchanged() -> None:
+    """A masked row keeps its parameters, moments and step count bit for bit, though its
+    leaf has a gradient (the fixed-shape step of the GPU path writes every row back)."""
+    bank = small_bank()
+    bank.moments["table"][0][3] = 0.5
+    ids = torch.tensor([1, 3])
+    before = {k: v[3].clone() for k, v in bank.params.items()}
+    mom = {k: (m[3].clone(), v[3].clone()) for k, (m, v) in bank.moments.items()}
+    leaves = leaf_params(bank, ids)
+    loss_of(bank, ids, leaves, torch.rand(2, 16, 3)).backward()
+    assert leaves["w1"].grad[1].abs().sum() > 0
+    MaskedAdam(lr=1e-2).step(bank, ids, leaves, torch.tensor([True, False]))
+    for k in bank.params:
+        assert torch.equal(bank.params[k][3], before[k]), k
+        assert torch.equal(bank.moments[k][0][3], mom[k][0]), k
+        assert torch.equal(bank.moments[k][1][3], mom[k][1]), k
+    assert not torch.equal(bank.params["w1"][1], leaves["w1"][0].detach())
+    assert bank.iterations.tolist()[:4] == [0, 1, 0, 0]

@@ -144,15 +144,40 @@ def test_batch_is_padded_to_fixed_shapes(keyframes) -> None:
 
 
 def test_choose_fields_prefers_observed_and_replaces_invisible() -> None:
-    from ngm_service.training.sampling import choose_fields
+    from ngm_service.training.sampling import FieldDraw, choose_fields
 
     cand = torch.tensor([10, 11, 12, 13, 20, 21, 22, 23])  # 4 observed candidates, then others
+    draw = FieldDraw(cand, torch.ones(8, dtype=torch.bool), n_observed=4, k_observed=2)
     visible = torch.tensor([False, True, True, True, True, False, True, True])
-    out = choose_fields(cand, 4, 2, visible, 4)
-    assert out.tolist() == [11, 12, 20, 22]
+    slots, valid = choose_fields(draw, visible, 4)
+    assert slots.tolist() == [11, 12, 20, 22] and valid.all()
     # Not enough visible non-observed fields: observed ones fill the batch.
     visible = torch.tensor([True, True, True, True, False, False, False, True])
-    assert choose_fields(cand, 4, 2, visible, 4).tolist() == [10, 11, 12, 23]
+    slots, valid = choose_fields(draw, visible, 4)
+    assert slots.tolist() == [10, 11, 12, 23] and valid.all()
+    # Too few visible candidates: the rows are filled with invisible ones, marked invalid.
+    visible = torch.tensor([False, True, False, False, False, False, False, True])
+    slots, valid = choose_fields(draw, visible, 4)
+    assert sorted(slots[valid].tolist()) == [11, 23] and len(set(slots.tolist())) == 4
+
+
+def test_sample_fields_draws_distinct_slots_of_each_group() -> None:
+    from ngm_service.training.sampling import sample_fields
+
+    alive = torch.zeros(40, dtype=torch.bool)
+    alive[:30] = True
+    observed = torch.zeros(40, dtype=torch.bool)
+    observed[[1, 5, 7]] = True
+    g = torch.Generator().manual_seed(0)
+    draw = sample_fields(alive, observed, 3, 8, 0.5, g, oversample=2)
+    assert draw.k_observed == 3 and draw.n_observed == 6
+    slots = draw.slots.tolist()
+    assert len(slots) == 16 and len(set(slots)) == 16
+    obs_part, valid = slots[:6], draw.valid.tolist()
+    assert sorted(s for s, ok in zip(obs_part, valid[:6], strict=True) if ok) == [1, 5, 7]
+    assert all(valid[6:]) and all(alive[s] for s in slots[6:])
+    few = sample_fields(alive & (torch.arange(40) < 5), None, 0, 8, 0.5, g, oversample=2)
+    assert few.valid.sum() == 5 and len(set(few.slots.tolist())) == 16
 
 
 def test_restore_across_devices_reseeds_a_foreign_generator_state(keyframes, caplog) -> None:
