@@ -100,8 +100,13 @@ class FieldBank:
         self.iterations = pad(self.iterations)
         self.serial = pad(self.serial, -1)
         self.shift = pad(self.shift)
-        self.params = {k: pad(v) for k, v in self.params.items()}
-        self.moments = {k: (pad(m), pad(v)) for k, (m, v) in self.moments.items()}
+        # One tensor at a time, each old one released before the next is grown: the peak is
+        # the bank plus its largest tensor's new rows, not the old and the new bank at once
+        # (on a card, a quarter more than the bank would otherwise be needed twice over).
+        for k in list(self.params):
+            self.params[k] = pad(self.params[k])
+            self.moments[k] = (pad(self.moments[k][0]), self.moments[k][1])
+            self.moments[k] = (self.moments[k][0], pad(self.moments[k][1]))
         if self.prior is not None:
             self.prior.grow(capacity)
         self.capacity = capacity

@@ -84,8 +84,11 @@ class FieldPrior:
         def pad(t: Tensor) -> Tensor:
             return grown(t, capacity)
 
-        self.tsdf, self.weight = pad(self.tsdf), pad(self.weight)
-        self.rgb, self.color_weight = pad(self.rgb), pad(self.color_weight)
+        # one at a time: each old tensor is released before the next one grows
+        self.tsdf = pad(self.tsdf)
+        self.weight = pad(self.weight)
+        self.rgb = pad(self.rgb)
+        self.color_weight = pad(self.color_weight)
         self.capacity = capacity
 
     def clear(self, ids: Tensor) -> None:

@@ -6,6 +6,7 @@ import pytest
 import torch
 
 from ngm_service.core.errors import IncompatibleState
+from ngm_service.core.growth import grown
 from ngm_service.map.config import EncodingConfig, MapConfig
 from ngm_service.map.field_bank import PARAM_NAMES, FieldBank
 
@@ -53,6 +54,31 @@ def test_growth_beyond_capacity_keeps_fields() -> None:
     torch.testing.assert_close(bank.forward(first, p_W), before, atol=0, rtol=0)
     assert bank.alive.sum() == 7
     assert (bank.parent[more] == 1).all() and (bank.iterations[more] == 0).all()
+
+
+def test_growth_holds_at_most_one_old_tensor_at_a_time(monkeypatch) -> None:
+    """Growth replaces the per-slot tensors one by one: when a tensor grows, every tensor
+    grown before it has released its old rows (peak = the bank + one tensor's new rows, not
+    the old and the new bank at once: what fits a card's memory)."""
+    import gc
+    import weakref
+
+    from ngm_service.map import field_bank
+
+    bank = make_bank(capacity=2)
+    bank.add_fields(torch.zeros(2, 3), [0, 0])
+    olds: list[weakref.ref] = []
+
+    def tracked(t, rows, fill=0):
+        gc.collect()
+        held = [r for r in olds if r() is not None]
+        assert not held, f"{len(held)} old tensors still held while growing the next"
+        olds.append(weakref.ref(t))
+        return grown(t, rows, fill)
+
+    monkeypatch.setattr(field_bank, "grown", tracked)
+    bank.add_fields(torch.ones(5, 3), [1] * 5)
+    assert bank.capacity == 10 and len(olds) >= 3 * len(PARAM_NAMES)  # params + 2 moments
 
 
 def test_remove_and_reuse_slot() -> None:
