@@ -1,7 +1,9 @@
-"""Spatial index of field centres for k-nearest-field queries (scipy cKDTree).
+"""Spatial index of field centres for k-nearest-field queries.
 
-The tree is rebuilt lazily, only when the bank's ``version`` changed (fields added, removed or
-moved); training steps do not move centres and keep the tree.
+On the host a scipy cKDTree (or the numba kernel) searches; on a GPU an exhaustive torch search
+(``map.device_knn``) keeps the query on the device. The index is rebuilt lazily, only when the
+bank's ``version`` changed (fields added, removed or moved); training steps do not move centres
+and keep it.
 """
 
 from __future__ import annotations
@@ -12,7 +14,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from ngm_service.map import cpu_kernels
+from ngm_service.map import cpu_kernels, device_knn
 
 _PARALLEL_MIN_POINTS = 16_384
 
@@ -27,6 +29,9 @@ class FieldIndex:
         workers: Threads of the kd-tree query (-1 = all cores).
         kernels: Search a few hundred fields exhaustively with the numba kernel once compiled
             (``map.cpu_kernels``; faster than the kd-tree there).
+        device_search: :meth:`knn_tensor` searches in torch on the bank's device (no host
+            round trip); None does so except on a CPU bank, where the kd-tree is faster
+            (100k points, 1,000 fields, 2-core CPU: 28 ms against 118 ms).
     """
 
     def __init__(
@@ -35,9 +40,11 @@ class FieldIndex:
         field_ids: Sequence[int] | torch.Tensor | None = None,
         workers: int = -1,
         kernels: bool = True,
+        device_search: bool | None = None,
     ) -> None:
         self._bank = bank
         self.kernels = kernels
+        self.device_search = device_search
         self._subset = None if field_ids is None else torch.as_tensor(field_ids).long().cpu()
         self._workers = workers
         self._version: int | None = None
@@ -45,6 +52,8 @@ class FieldIndex:
         self._ids = np.empty(0, np.int64)
         self._ids_or_missing = np.full(1, -1, np.int64)
         self._centers_W = np.empty((0, 3), np.float64)
+        self._ids_dev = torch.empty(0, dtype=torch.long)
+        self._centers_dev = torch.empty((0, 3))
         self.rebuilds = 0
         """How many times the tree was rebuilt (for tests and stats)."""
 
@@ -82,6 +91,8 @@ class FieldIndex:
         self._ids_or_missing = np.append(self._ids, -1)
         self._centers_W = centers.detach().cpu().double().numpy().reshape(-1, 3)
         self._tree = cKDTree(self._centers_W) if len(self._ids) else None
+        self._centers_dev = centers.detach().float().reshape(-1, 3).contiguous()
+        self._ids_dev = ids.to(self._centers_dev.device)
         self._version = version
         self.rebuilds += 1
         return True
@@ -120,3 +131,33 @@ class FieldIndex:
         ids = self._ids_or_missing[np.asarray(j).reshape(n, k)]
         dist = np.asarray(d, np.float32).reshape(n, k)
         return torch.from_numpy(ids), torch.from_numpy(dist)
+
+    def searches_on_device(self) -> bool:
+        """Whether :meth:`knn_tensor` runs in torch on the bank's device."""
+        if self.device_search is None:
+            return torch.device(self._bank.device).type != "cpu"
+        return self.device_search
+
+    def knn_tensor(
+        self, p_W: torch.Tensor, k: int, max_distance_m: float = np.inf
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """:meth:`knn` of points on the bank's device, answered on that device.
+
+        With :meth:`searches_on_device` nothing is read back (the index's own tensors are
+        rebuilt only when the bank's version changed); otherwise the host search is used.
+        """
+        self.refresh()
+        if self.searches_on_device():
+            return device_knn.knn_brute(
+                p_W.reshape(-1, 3), self._centers_dev, self._ids_dev, k, max_distance_m
+            )
+        ids, dist = self.knn(p_W, k, max_distance_m)
+        if p_W.device != ids.device:
+            ids, dist = ids.to(p_W.device), dist.to(p_W.device)
+        return ids, dist
+
+    def first_field(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """The first indexed field's id (a 0-d tensor) and centre ``[3]``, on the bank's
+        device: what padding pairs evaluate (any valid field at a point inside it)."""
+        self.refresh()
+        return self._ids_dev[0], self._centers_dev[0]

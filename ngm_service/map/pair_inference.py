@@ -13,8 +13,9 @@ that the compiled index maths sees two shapes however many points a query has.
 
 from __future__ import annotations
 
+import weakref
 from collections.abc import Iterator
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import torch
@@ -26,36 +27,79 @@ if TYPE_CHECKING:
 PAIR_BUCKETS = (2048, 65536)
 """Pairs per encoding call: large buckets first, the rest in small ones (``bucket_chunks``)."""
 _MLP_ROW_LENGTHS = (16, 64, 256, 1024, 4096)
-_MLP_ROW_LENGTHS_NP = np.array(_MLP_ROW_LENGTHS)
 _MLP_ROW_OVERHEAD = 32  # points' worth of per-row cost (weight gather, bmm setup)
 _INT32_LIMIT = 2**31
+_ALIVE: weakref.WeakKeyDictionary[Any, tuple[int, int]] = weakref.WeakKeyDictionary()
 _SMALL_CALLS_PER_LARGE = 16  # small-bucket calls that cost as much as one large one
 
 
-def mlp_rows(field_sorted: np.ndarray) -> tuple[np.ndarray, np.ndarray, int]:
-    """Cut the runs of a field-sorted pair list into rows of one length.
+def row_layout(field_sorted: Tensor, n: int, n_rows: int, capacity: int) -> tuple[Tensor, Tensor]:
+    """Cut the runs of a field-sorted pair list into rows of ``n``, on its device.
+
+    Every shape is known on the host: a caller sizes ``n_rows`` by :func:`max_rows` (padding
+    rows repeat the last field), so nothing waits for the data (issue 17).
 
     Args:
-        field_sorted: int64 ``[P]`` field ids, ascending.
+        field_sorted: int64 ``[P]`` field ids, ascending, below ``capacity``.
+        n: Row length.
+        n_rows: Rows to lay out (at least the rows the runs need).
+        capacity: Bound of the field ids.
 
     Returns:
-        slot: ``[P]`` position ``row * n + col`` of each pair; row_field: ``[R]`` field of
-        each row; n: the row length (the one of ``_MLP_ROW_LENGTHS`` with least padding plus
-        per-row overhead).
+        slot: ``[P]`` position ``row * n + col`` of each pair; row_field: ``[n_rows]`` field of
+        each row.
     """
-    if not len(field_sorted):
-        return np.empty(0, np.int64), np.empty(0, np.int64), _MLP_ROW_LENGTHS[0]
-    # runs of a sorted array (np.unique would sort it again)
-    first = np.flatnonzero(np.r_[True, field_sorted[1:] != field_sorted[:-1]])
-    uniq, counts = field_sorted[first], np.diff(np.r_[first, len(field_sorted)])
-    lengths = _MLP_ROW_LENGTHS_NP[:, None]
-    costs = (-(-counts[None, :] // lengths) * (lengths + _MLP_ROW_OVERHEAD)).sum(1)
-    n = int(_MLP_ROW_LENGTHS_NP[int(np.argmin(costs))])
-    rows_per_field = -(-counts // n)
-    row_start = np.cumsum(rows_per_field) - rows_per_field
-    rank = np.arange(len(field_sorted)) - np.repeat(first, counts)
-    row = np.repeat(row_start, counts) + rank // n
-    return row * n + rank % n, np.repeat(uniq, rows_per_field), n
+    f = field_sorted
+    ids = torch.arange(capacity + 1, device=f.device)
+    first = torch.searchsorted(f, ids)  # [C + 1] first pair of each field's run
+    rows = (first[1:] - first[:-1] + (n - 1)) // n  # [C]
+    row_end = torch.cumsum(rows, 0)
+    rank = torch.arange(f.shape[0], device=f.device) - first[f]
+    slot = (row_end[f] - rows[f] + rank // n) * n + rank % n
+    r = torch.arange(n_rows, device=f.device)
+    row_field = torch.searchsorted(row_end, r, right=True)
+    return slot, row_field.clamp_max(max(capacity - 1, 0))
+
+
+def max_rows(n_pairs: int, n_fields: int, n: int) -> int:
+    """Rows of length ``n`` that any ``n_pairs`` pairs of ``n_fields`` fields can need."""
+    return -(-n_pairs // n) + min(n_fields, n_pairs)
+
+
+def row_length(n_pairs: int, n_fields: int, lengths: tuple[int, ...], overhead: int) -> int:
+    """The row length of least padded size (plus per-row ``overhead``) in the worst case."""
+    return min(lengths, key=lambda n: max_rows(n_pairs, n_fields, n) * (n + overhead))
+
+
+def mlp_rows(field_sorted: np.ndarray, n_fields: int | None = None):
+    """:func:`row_layout` of ``_MLP_ROW_LENGTHS`` rows for a host array (tests and docs).
+
+    Returns:
+        ``(slot [P], row_field [R], n)`` as numpy arrays and the row length.
+    """
+    f = torch.from_numpy(np.asarray(field_sorted, np.int64))
+    bound = len(f) if n_fields is None else n_fields
+    n = row_length(len(f), bound, _MLP_ROW_LENGTHS, _MLP_ROW_OVERHEAD)
+    capacity = int(f.max()) + 1 if len(f) else 1
+    slot, row_field = row_layout(f, n, max_rows(len(f), bound, n), capacity)
+    return slot.numpy(), row_field.numpy(), n
+
+
+def alive_count(bank: FieldBank) -> int:
+    """Live fields of the bank, read once per ``bank.version``: the host-side bound of the
+    distinct fields of a pair list."""
+    version = int(bank.version)
+    cached = _ALIVE.get(bank)
+    if cached is None or cached[0] != version:
+        cached = (version, int(bank.alive.sum()))
+        _ALIVE[bank] = cached
+    return cached[1]
+
+
+def _on(bank: FieldBank, t: Tensor, dtype: torch.dtype) -> Tensor:
+    """``t`` on the bank's device with ``dtype``, moved only when elsewhere."""
+    t = t if t.dtype == dtype else t.to(dtype)
+    return t if t.device == bank.device else t.to(bank.device)
 
 
 def _tables_and_base(bank: FieldBank, field: Tensor) -> tuple[Tensor, Tensor]:
@@ -125,18 +169,41 @@ def encode_pairs(bank: FieldBank, field: Tensor, p_W: Tensor, allow_new: bool) -
     return parts[0] if len(parts) == 1 else torch.cat(parts, dim=1)
 
 
-def mlp_pairs(bank: FieldBank, field_sorted: Tensor, feat: Tensor) -> Tensor:
-    """``[P, 4]`` raw outputs of the per-field MLPs on ``feat [D, P]`` (pairs sorted by field)."""
-    slot_np, row_field_np, n = mlp_rows(field_sorted.cpu().numpy())
-    dev = feat.device
-    slot = torch.from_numpy(slot_np).to(dev)
-    row_field = torch.from_numpy(row_field_np).to(dev)
-    R, D = row_field.shape[0], feat.shape[0]
+def mlp_pairs(bank: FieldBank, field_sorted: Tensor, feat: Tensor, n_fields: int) -> Tensor:
+    """``[P, 4]`` raw outputs of the per-field MLPs on ``feat [D, P]`` (pairs sorted by field,
+    of at most ``n_fields`` distinct fields; rows laid out on the device)."""
+    P, D = field_sorted.shape[0], feat.shape[0]
+    n = row_length(P, n_fields, _MLP_ROW_LENGTHS, _MLP_ROW_OVERHEAD)
+    R = max_rows(P, n_fields, n)
+    slot, row_field = row_layout(field_sorted, n, R, int(bank.capacity))
     x = feat.new_zeros((D, R * n)).index_copy_(1, slot, feat).view(D, R, n).transpose(0, 1)
     p = bank.params
     h = torch.relu(torch.baddbmm(p["b1"][row_field, :, None], p["w1"][row_field], x))
     out = torch.baddbmm(p["b2"][row_field, :, None], p["w2"][row_field], h)  # [R, 4, n]
     return out.transpose(1, 2).reshape(R * n, -1).index_select(0, slot)
+
+
+def pair_outputs(
+    bank: FieldBank, field: Tensor, p_W: Tensor, allow_new: bool = False
+) -> tuple[Tensor, Tensor]:
+    """Raw outputs ``[P, 4]`` and the prior's coverage ``[P]`` (ones without prior) of field
+    ``field[i]`` at ``p_W[i]``, differentiable in ``p_W`` (the eager encoding then runs).
+
+    Same as :func:`infer_pairs` (which calls it without autograd); the SDF gradient uses it
+    to differentiate the blend without padding the encoding.
+    """
+    if field.shape[0] == 0:
+        return p_W.new_zeros((0, 4)), p_W.new_zeros(0)
+    field, p_W = _on(bank, field, torch.long), _on(bank, p_W, torch.float32)
+    order = torch.argsort(field, stable=True)
+    field_s = field[order]
+    feat = encode_pairs(bank, field_s, p_W[order], allow_new)
+    raw = mlp_pairs(bank, field_s, feat, alive_count(bank))
+    out = raw.new_empty(raw.shape).index_copy(0, order, raw)
+    if bank.prior is None:
+        return out, out.new_ones(out.shape[0])
+    s, rgb, cov = bank.prior.sample(field, unit_cube_pairs(bank, field, p_W))
+    return out + torch.cat([rgb, s[:, None]], dim=1), cov
 
 
 @torch.no_grad()
@@ -152,19 +219,7 @@ def infer_pairs(bank: FieldBank, field: Tensor, p_W: Tensor, *, allow_new: bool 
     Returns:
         ``[P, 4]`` in the order of the pairs.
     """
-    if field.shape[0] == 0:
-        return p_W.new_zeros((0, 4))
-    field = field.to(bank.device, torch.long)
-    p_W = p_W.to(bank.device, torch.float32)
-    order = torch.argsort(field, stable=True)
-    field_s = field[order]
-    feat = encode_pairs(bank, field_s, p_W[order], allow_new)
-    out = torch.empty((field.shape[0], 4), device=p_W.device)
-    out[order] = mlp_pairs(bank, field_s, feat)
-    if bank.prior is not None:
-        s, rgb, _cov = bank.prior.sample(field, unit_cube_pairs(bank, field, p_W))
-        out += torch.cat([rgb, s[:, None]], dim=1)
-    return out
+    return pair_outputs(bank, field, p_W, allow_new)[0]
 
 
 def unit_cube_pairs(bank: FieldBank, field: Tensor, p_W: Tensor) -> Tensor:
@@ -178,8 +233,8 @@ def prior_coverage(bank: FieldBank, field: Tensor, p_W: Tensor) -> Tensor:
     """``[P]`` coverage of field ``field[i]``'s prior at ``p_W[i]`` (ones without prior)."""
     if getattr(bank, "prior", None) is None or field.shape[0] == 0:
         return p_W.new_ones(field.shape[0])
-    field = field.to(bank.device, torch.long)
-    u = unit_cube_pairs(bank, field, p_W.to(bank.device, torch.float32))
+    field = _on(bank, field, torch.long)
+    u = unit_cube_pairs(bank, field, _on(bank, p_W, torch.float32))
     return bank.prior.sample(field, u)[2]
 
 
@@ -210,6 +265,6 @@ def prior_pairs(bank: FieldBank, field: Tensor, p_W: Tensor) -> Tensor:
     """``[P, 4]`` prior alone ``(r, g, b, s)`` of field ``field[i]`` at ``p_W[i]``."""
     if field.shape[0] == 0:
         return p_W.new_zeros((0, 4))
-    field = field.to(bank.device, torch.long)
-    s, rgb, _cov = bank.prior.sample(field, unit_cube_pairs(bank, field, p_W.to(bank.device)))
+    field = _on(bank, field, torch.long)
+    s, rgb, _cov = bank.prior.sample(field, unit_cube_pairs(bank, field, _on(bank, p_W, p_W.dtype)))
     return torch.cat([rgb, s[:, None]], dim=1)

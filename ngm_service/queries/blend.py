@@ -7,8 +7,11 @@ d_2 > r, as in the paper); neighbours whose weight falls below ``cfg.skip_weight
 dropped and the rest renormalised (saves most second-field evaluations: d_2 - d_1 > ln(1000) / xi).
 
 Evaluation without autograd goes through ``bank.infer_pairs`` (``map.pair_inference``: no
-padding of the encoding); the differentiable path (autograd gradients) sorts the (point,
-field) pairs by field and pads them into equal-length rows for ``bank.forward``.
+padding of the encoding); banks without it (test stand-ins) sort the (point, field) pairs by
+field and pad them into equal-length rows for ``bank.forward`` (:func:`evaluate_pairs`).
+
+The torch path keeps a chunk on the bank's device (issue 17): neighbour search, weights and
+row layouts have shapes the host knows, so nothing waits for the device until the answer.
 """
 
 from __future__ import annotations
@@ -18,12 +21,18 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
-import numpy as np
 import torch
 
+from ngm_service.core.transfer import upload
 from ngm_service.map import cpu_kernels
 from ngm_service.map.neighbours import FieldIndex
-from ngm_service.map.pair_inference import prior_coverage, prior_pairs
+from ngm_service.map.pair_inference import (
+    max_rows,
+    prior_coverage,
+    prior_pairs,
+    row_layout,
+    row_length,
+)
 from ngm_service.queries.config import QueryConfig
 
 SKIP_WEIGHT = 1e-3
@@ -55,17 +64,24 @@ class Blended:
 class Pairs:
     """(point, field) pairs of a chunk with their blending weights.
 
+    On the device path every point keeps its k neighbour pairs (a shape the host knows);
+    dropped ones are padding of weight 0 evaluated at their field's centre, sorted last.
+
     Attributes:
         point: int64 [P] row of the point in the chunk.
-        field: int64 [P] field id.
-        weight: [P] blending weight (rows of one point sum to 1).
+        field: int64 [P] field id (an indexed field, also for padding).
+        weight: [P] blending weight (rows of one point sum to 1; 0 for padding).
         observed: bool [n] points inside at least one field.
+        p_W: [P, 3] where to evaluate each pair: its point, or its field's centre for padding.
+        kept: bool [P] the pair is not padding.
     """
 
     point: torch.Tensor
     field: torch.Tensor
     weight: torch.Tensor
     observed: torch.Tensor
+    p_W: torch.Tensor
+    kept: torch.Tensor
 
 
 def skip_distance_m(cfg: QueryConfig) -> float:
@@ -79,89 +95,87 @@ def search_radius_m(bank: Any, cfg: QueryConfig) -> float:
 
 
 def find_pairs(bank: Any, index: FieldIndex, p_W: torch.Tensor, cfg: QueryConfig) -> Pairs:
-    """Neighbour search and blending weights (no autograd).
+    """Neighbour search and blending weights (no autograd), on the points' device.
+
+    Nothing is read back where the device is not in :data:`COUNT_PAIRS_ON`: the pairs keep
+    the fixed shape ``[n * k]`` with the dropped ones as padding. On CPU, where reading is
+    free, the kept pairs are counted and the padding cut off (fewer evaluations).
 
     Args:
         bank: The field bank (for ``radius_m`` and the device).
         index: Index of the fields to blend.
-        p_W: [n, 3] points, world frame.
+        p_W: [n, 3] points, world frame, on the bank's device.
         cfg: Query settings.
 
     Returns:
         The pairs to evaluate.
     """
-    radius_m = float(bank.radius_m)
-    ids_t, dist_t = index.knn(p_W, cfg.knn, max_distance_m=search_radius_m(bank, cfg))
-    ids, dist = ids_t.numpy(), dist_t.numpy()
-    observed = dist[:, 0] < radius_m
-    with np.errstate(invalid="ignore"):
-        gap = np.where(observed[:, None], dist - dist[:, :1], np.inf)
-    weight = np.exp(-cfg.distance_factor * gap)  # softmax up to the common factor
+    k = cfg.knn
+    if len(index) == 0:
+        return _no_pairs(p_W)
+    ids, dist = index.knn_tensor(p_W, k, max_distance_m=search_radius_m(bank, cfg))
+    observed = dist[:, 0] < float(bank.radius_m)
+    gap = torch.where(observed[:, None], dist - dist[:, :1], torch.inf)
+    weight = torch.exp(-cfg.distance_factor * gap)  # softmax up to the common factor
+    fill, fill_W = index.first_field()
     if getattr(bank, "prior", None) is not None:
-        weight, observed = _weigh_by_coverage(bank, p_W, ids, weight, observed)
-    weight /= np.maximum(weight.sum(1, keepdims=True), 1e-30)
-    weight[(weight < cfg.skip_weight) | (ids < 0)] = 0.0
-    weight /= np.maximum(weight.sum(1, keepdims=True), 1e-30)
+        weight, observed = _weigh_by_coverage(bank, p_W, ids, weight, observed, fill)
+    weight = weight / weight.sum(1, keepdim=True).clamp_min(1e-30)
+    weight = torch.where((weight < cfg.skip_weight) | (ids < 0), 0.0, weight)
+    weight = (weight / weight.sum(1, keepdim=True).clamp_min(1e-30)).reshape(-1)
     keep = weight > 0
-    point = np.nonzero(keep)[0]
-    dev = bank.device
-    return Pairs(
-        torch.from_numpy(point).to(dev),
-        torch.from_numpy(ids[keep]).to(dev),
-        torch.from_numpy(weight[keep].astype(np.float32)).to(dev),
-        torch.from_numpy(observed).to(dev),
-    )
+    order = _kept_first(keep)
+    if p_W.device.type in COUNT_PAIRS_ON:
+        order = order[: int(keep.sum())]
+    kept = keep[order]
+    field = torch.where(kept, ids.reshape(-1)[order], fill)
+    point = order // k
+    pair_W = torch.where(kept[:, None], p_W[point], fill_W)
+    return Pairs(point, field, weight[order], observed, pair_W, kept)
+
+
+COUNT_PAIRS_ON = frozenset({"cpu"})
+"""Device types on which :func:`find_pairs` reads the kept-pair count back to evaluate only
+the kept pairs (on CPU that read is free and saves ~15 % of the evaluations); elsewhere the
+padding is evaluated and weighed zero, so that a chunk never waits for the device."""
+
+
+def _kept_first(keep: torch.Tensor) -> torch.Tensor:
+    """Indices of the kept pairs, in order, then of the others (a stable partition without
+    a sort)."""
+    i = torch.arange(keep.shape[0], device=keep.device)
+    before = torch.cumsum(keep, 0)  # kept pairs up to and including i
+    pos = torch.where(keep, before - 1, before[-1:] + i - before)
+    return torch.empty_like(i).index_copy_(0, pos, i)
+
+
+def _no_pairs(p_W: torch.Tensor) -> Pairs:
+    none = torch.zeros(0, dtype=torch.long, device=p_W.device)
+    observed = torch.zeros(p_W.shape[0], dtype=torch.bool, device=p_W.device)
+    return Pairs(none, none, p_W.new_zeros(0), observed, p_W.new_zeros((0, 3)), none.bool())
 
 
 def _weigh_by_coverage(
-    bank: Any, p_W: torch.Tensor, ids: np.ndarray, weight: np.ndarray, observed: np.ndarray
-) -> tuple[np.ndarray, np.ndarray]:
+    bank: Any,
+    p_W: torch.Tensor,
+    ids: torch.Tensor,
+    weight: torch.Tensor,
+    observed: torch.Tensor,
+    fill: torch.Tensor,
+) -> tuple[torch.Tensor, torch.Tensor]:
     """Blending weights times each field's prior coverage at the point (a field that has not
-    seen a point does not vote there); a point no field has seen is unobserved."""
-    rows, cols = np.nonzero((weight > 0) & (ids >= 0) & observed[:, None])
-    cov = prior_coverage(
-        bank,
-        torch.from_numpy(ids[rows, cols]).to(bank.device),
-        p_W[torch.from_numpy(rows).to(p_W.device)],
-    )
-    out = np.zeros_like(weight)
-    out[rows, cols] = weight[rows, cols] * cov.cpu().numpy()
+    seen a point does not vote there); a point no field has seen is unobserved. Every
+    neighbour is sampled (a fixed shape); those without weight under a valid field id."""
+    n, k = ids.shape
+    use = (weight > 0) & (ids >= 0) & observed[:, None]
+    field = torch.where(use, ids, fill).reshape(-1)
+    cov = prior_coverage(bank, field, p_W[:, None, :].expand(n, k, 3).reshape(-1, 3))
+    out = torch.where(use, weight * cov.reshape(n, k), 0.0)
     return out, observed & (out.sum(1) > 0)
-
-
-def _row_length(counts: np.ndarray) -> int:
-    """Row length minimising padded points plus a per-row overhead."""
-    best, best_cost = _ROW_LENGTHS[0], math.inf
-    for n in _ROW_LENGTHS:
-        cost = float((-(-counts // n) * (n + _ROW_OVERHEAD_POINTS)).sum())
-        if cost < best_cost:
-            best, best_cost = n, cost
-    return best
 
 
 def _rows_per_call(n: int, max_points_per_call: int) -> int:
     return max(1, min(_ROWS_PER_CALL.get(n, 8), max_points_per_call // n))
-
-
-def pair_layout(field: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, int]:
-    """Sort pairs by field and cut each field's run into rows of one common length.
-
-    Args:
-        field: int64 [P] field id of each pair.
-
-    Returns:
-        order: [P] pair indices sorted by field; row, col: [P] slot of sorted pair i;
-        row_field: [rows] field of each row; n: the row length.
-    """
-    small = field.max(initial=0) < np.iinfo(np.int16).max
-    order = np.argsort(field.astype(np.int16 if small else np.int32), kind="stable")
-    uniq, first, counts = np.unique(field[order], return_index=True, return_counts=True)
-    n = _row_length(counts)
-    rows_per_field = -(-counts // n)
-    row_start = np.cumsum(rows_per_field) - rows_per_field
-    rank = np.arange(len(field)) - np.repeat(first, counts)
-    row = np.repeat(row_start, counts) + rank // n
-    return order, row, rank % n, np.repeat(uniq, rows_per_field), n
 
 
 def evaluate_pairs(
@@ -169,36 +183,41 @@ def evaluate_pairs(
     field: torch.Tensor,
     p_W: torch.Tensor,
     max_points_per_call: int,
+    n_fields: int,
+    capacity: int,
     channels: int = 4,
 ) -> torch.Tensor:
     """Evaluate f_field(p) for P pairs by sorting by field and padding to equal rows.
+
+    The rows are laid out on the device (``pair_inference.row_layout``) for the most rows
+    ``n_fields`` fields can need, so nothing is read back; padding rows are evaluated too.
 
     Args:
         fn: ``bank.infer`` or ``bank.forward``: (field_ids [B], p_W [B, N, 3]) -> [B, N, 4].
         field: int64 [P] field id of each pair.
         p_W: [P, 3] point of each pair (may require grad).
         max_points_per_call: Bound of B * N per call (memory).
+        n_fields: Bound of the distinct fields among the pairs.
+        capacity: Bound of the field ids.
         channels: Outputs per point of ``fn``.
 
     Returns:
         [P, channels] raw outputs in pair order.
     """
-    if field.shape[0] == 0:
+    P = field.shape[0]
+    if P == 0:
         return p_W.new_zeros((0, channels))
-    order, row, col, row_field, n = pair_layout(field.cpu().numpy())
-    dev = p_W.device
-    row_field_t = torch.from_numpy(row_field).to(dev)
-    slot = np.empty(len(order), np.int64)
-    slot[order] = row * n + col
-    slot_t = torch.from_numpy(slot).to(dev)
+    n = row_length(P, n_fields, _ROW_LENGTHS, _ROW_OVERHEAD_POINTS)
     # every call gets exactly `step` rows: few distinct shapes for the bank's compiled path
     step = _rows_per_call(n, max_points_per_call)
-    n_rows = -(-len(row_field) // step) * step
-    row_field_t = torch.cat([row_field_t, row_field_t[:1].expand(n_rows - len(row_field))])
-    buf = p_W.new_zeros((n_rows * n, 3)).index_copy(0, slot_t, p_W).reshape(-1, n, 3)
-    outs = [fn(row_field_t[i : i + step], buf[i : i + step]) for i in range(0, n_rows, step)]
+    n_rows = -(-max_rows(P, n_fields, n) // step) * step
+    order = torch.argsort(field, stable=True)
+    slot_sorted, row_field = row_layout(field[order], n, n_rows, capacity)
+    slot = torch.empty_like(slot_sorted).index_copy_(0, order, slot_sorted)
+    buf = p_W.new_zeros((n_rows * n, 3)).index_copy(0, slot, p_W).reshape(-1, n, 3)
+    outs = [fn(row_field[i : i + step], buf[i : i + step]) for i in range(0, n_rows, step)]
     out = outs[0] if len(outs) == 1 else torch.cat(outs)
-    return out.reshape(-1, channels)[slot_t]
+    return out.reshape(-1, channels)[slot]
 
 
 def blend_pairs(
@@ -264,7 +283,7 @@ def blend(
     Returns:
         The blended outputs on the bank's device.
     """
-    p_W = p_W.to(bank.device, torch.float32).reshape(-1, 3)
+    p_W = upload(p_W.reshape(-1, 3), torch.device(bank.device))
     parts = []
     with torch.no_grad():
         for start in range(0, p_W.shape[0], cfg.chunk_points):
@@ -273,9 +292,9 @@ def blend(
             if part is None:
                 pairs = find_pairs(bank, index, chunk, cfg)
                 if prior_only:
-                    vals = prior_pairs(bank, pairs.field, chunk[pairs.point])
+                    vals = prior_pairs(bank, pairs.field, pairs.p_W)
                 else:
-                    vals = bank.infer_pairs(pairs.field, chunk[pairs.point])
+                    vals = bank.infer_pairs(pairs.field, pairs.p_W)
                 part = blend_pairs(chunk.shape[0], pairs, vals, pairs.weight, with_color)
             parts.append(part)
     if not parts:

@@ -8,13 +8,17 @@ from typing import Any
 import numpy as np
 import torch
 
+from ngm_service.core.transfer import read_back, upload
 from ngm_service.core.types import SdfResult
+from ngm_service.map.field_bank import FieldBank
 from ngm_service.map.neighbours import FieldIndex
+from ngm_service.map.pair_inference import pair_outputs
 from ngm_service.queries.blend import blend, evaluate_pairs, find_pairs
 from ngm_service.queries.config import QueryConfig
 
 _NO_POSITION_GRAD: weakref.WeakKeyDictionary[Any, bool] = weakref.WeakKeyDictionary()
 _GRAD_CHUNK_DIVISOR = 4
+_FD_CHUNK_DIVISOR = 6  # six probes a point
 
 
 def query_sdf(
@@ -28,6 +32,10 @@ def query_sdf(
 ) -> SdfResult:
     """Blended SDF (metres), observed mask, optional colour and gradient at N points.
 
+    The points go to the bank's device once; each chunk's answer (SDF, mask, colour and
+    gradient in one tensor) comes back by one read, and nothing else in a chunk waits for the
+    device (issue 17).
+
     Args:
         bank: The field bank.
         index: Index of the fields to blend (usually every alive field).
@@ -40,17 +48,71 @@ def query_sdf(
         The answer; ``sdf_m`` is +tau where ``observed`` is false.
     """
     pts = torch.as_tensor(np.asarray(p_W, np.float32) if not torch.is_tensor(p_W) else p_W)
-    pts = pts.to(torch.float32).reshape(-1, 3)
+    pts = upload(pts.reshape(-1, 3), torch.device(bank.device))
+    # with a gradient, one chunk of the answer is one chunk of either gradient method
+    step = max(1, cfg.chunk_points // _FD_CHUNK_DIVISOR) if with_grad else cfg.chunk_points
+    mode = _gradient_mode(bank, cfg) if with_grad else None
+    host = np.empty((pts.shape[0], 2 + 3 * with_color + 3 * with_grad), np.float32)
+    for start in range(0, pts.shape[0], step):
+        chunk = pts[start : start + step]
+        packed, mode = _chunk_answer(bank, index, chunk, cfg, with_color, mode)
+        host[start : start + chunk.shape[0]] = read_back(packed)
+    grad = host[:, -3:] if with_grad else None
+    if mode == "auto" and len(host) and not np.any(grad):  # not differentiable in positions
+        _NO_POSITION_GRAD[bank] = True
+        grad = (_gradient_fd(bank, index, pts, cfg) * float(bank.truncation_m)).cpu().numpy()
+    color = host[:, 2:5].astype(np.uint8) if with_color else None
+    sdf_m, observed = np.ascontiguousarray(host[:, 0]), host[:, 1] > 0.5
+    grad = None if grad is None else np.ascontiguousarray(grad, np.float32)
+    return SdfResult(sdf_m=sdf_m, observed=observed, grad=grad, color=color)
+
+
+def _chunk_answer(
+    bank: Any,
+    index: FieldIndex,
+    chunk: torch.Tensor,
+    cfg: QueryConfig,
+    with_color: bool,
+    mode: str | None,
+) -> tuple[torch.Tensor, str | None]:
+    """``[n, 2 (+3) (+3)]`` SDF (metres), observed, colour (0..255.5, truncated to uint8 on
+    the host) and gradient (metres per metre) of a chunk, and the gradient mode for the next
+    chunk (``auto`` turns into ``fd`` where autograd fails)."""
     tau = float(bank.truncation_m)
-    out = blend(bank, index, pts, cfg, with_color=with_color)
-    sdf_m = (out.s * tau).cpu().numpy().astype(np.float32)
-    color = None
+    out = blend(bank, index, chunk, cfg, with_color=with_color)
+    cols = [out.s[:, None] * tau, out.observed[:, None].to(out.s.dtype)]
     if with_color and out.rgb is not None:
-        color = to_uint8(out.rgb)
-    grad = None
-    if with_grad:
-        grad = (sdf_gradient(bank, index, pts, cfg) * tau).cpu().numpy().astype(np.float32)
-    return SdfResult(sdf_m=sdf_m, observed=out.observed.cpu().numpy(), grad=grad, color=color)
+        cols.append(out.rgb.clamp(0.0, 1.0) * 255.0 + 0.5)
+    if mode is not None:
+        grad = None if mode == "fd" else _try_autograd(bank, index, chunk, cfg, mode)
+        if grad is None:
+            mode = "fd"
+            if cfg.gradient_mode == "auto":
+                _NO_POSITION_GRAD[bank] = True
+            grad = _gradient_fd(bank, index, chunk, cfg)
+        cols.append(grad * tau)
+    return torch.cat(cols, dim=1), mode
+
+
+def _gradient_mode(bank: Any, cfg: QueryConfig) -> str:
+    if cfg.gradient_mode == "auto" and _NO_POSITION_GRAD.get(bank, False):
+        return "fd"
+    return cfg.gradient_mode
+
+
+def _try_autograd(
+    bank: Any, index: FieldIndex, p_W: torch.Tensor, cfg: QueryConfig, mode: str
+) -> torch.Tensor | None:
+    """Autograd gradient, or None where the bank is not differentiable and ``mode`` is auto."""
+    try:
+        grad = _gradient_autograd(bank, index, p_W, cfg)
+    except (RuntimeError, TypeError):
+        if mode == "autograd":
+            raise
+        return None
+    if grad is None and mode == "autograd":
+        raise RuntimeError("the bank is not differentiable in positions")
+    return grad
 
 
 def to_uint8(rgb: torch.Tensor) -> np.ndarray:
@@ -74,7 +136,7 @@ def sdf_gradient(bank: Any, index: FieldIndex, p_W: torch.Tensor, cfg: QueryConf
     Returns:
         [n, 3] ds/dp, per metre, on the bank's device.
     """
-    p_W = p_W.to(bank.device, torch.float32).reshape(-1, 3)
+    p_W = upload(p_W.reshape(-1, 3), torch.device(bank.device))
     mode = cfg.gradient_mode
     if mode == "auto" and _NO_POSITION_GRAD.get(bank, False):
         mode = "fd"
@@ -94,9 +156,10 @@ def sdf_gradient(bank: Any, index: FieldIndex, p_W: torch.Tensor, cfg: QueryConf
 
 def _gradient_fd(bank: Any, index: FieldIndex, p_W: torch.Tensor, cfg: QueryConfig) -> torch.Tensor:
     eps = cfg.gradient_eps_m
-    offsets = torch.cat([torch.eye(3), -torch.eye(3)]).to(p_W) * eps
+    eye = torch.eye(3, dtype=p_W.dtype, device=p_W.device)
+    offsets = torch.cat([eye, -eye]) * eps
     grads = []
-    step = max(1, cfg.chunk_points // 6)
+    step = max(1, cfg.chunk_points // _FD_CHUNK_DIVISOR)
     for start in range(0, p_W.shape[0], step):
         chunk = p_W[start : start + step]
         probes = (chunk[None, :, :] + offsets[:, None, :]).reshape(-1, 3)
@@ -110,9 +173,9 @@ def _gradient_fd(bank: Any, index: FieldIndex, p_W: torch.Tensor, cfg: QueryConf
 def blend_observed(
     bank: Any, index: FieldIndex, p_W: torch.Tensor, cfg: QueryConfig
 ) -> torch.Tensor:
-    """bool [n]: points inside at least one indexed field."""
-    _ids, dist = index.knn(p_W, 1, max_distance_m=float(bank.radius_m))
-    return (dist[:, 0] < float(bank.radius_m)).to(p_W.device)
+    """bool [n]: points (on the bank's device) inside at least one indexed field."""
+    _ids, dist = index.knn_tensor(p_W, 1, max_distance_m=float(bank.radius_m))
+    return dist[:, 0] < float(bank.radius_m)
 
 
 def _gradient_autograd(
@@ -126,18 +189,16 @@ def _gradient_autograd(
         pairs = find_pairs(bank, index, chunk, cfg)
         with torch.enable_grad():
             p = chunk.clone().requires_grad_(True)
-            pp = p[pairs.point]
-            dist = (pp - centers_W[pairs.field]).norm(dim=1)
-            logit = -cfg.distance_factor * dist
-            logit = logit - logit.detach().max() if logit.numel() else logit
-            e = torch.exp(logit)
-            if getattr(bank, "prior", None) is None:
-                vals = evaluate_pairs(bank.forward, pairs.field, pp, cfg.infer_batch_points)
-            else:  # weights times the prior's coverage, as in queries.blend
-                vals = evaluate_pairs(
-                    _with_coverage(bank), pairs.field, pp, cfg.infer_batch_points, 5
-                )
-                e = e * vals[:, 4]
+            # padding pairs sit at their field's centre, outside autograd, with no weight
+            pp = torch.where(pairs.kept[:, None], p[pairs.point], pairs.p_W)
+            logit = -cfg.distance_factor * (pp - centers_W[pairs.field]).norm(dim=1)
+            shift = logit.new_zeros(())  # a common factor against underflow
+            if logit.numel():
+                top = torch.where(pairs.kept, logit.detach(), -torch.inf).amax()
+                shift = torch.where(torch.isfinite(top), top, shift)
+            e = torch.where(pairs.kept, torch.exp(logit - shift), 0.0)
+            vals, cov = _pair_outputs(bank, index, pairs.field, pp, cfg)
+            e = e * cov  # weights times the prior's coverage, as in queries.blend
             num = p.new_zeros(chunk.shape[0]).index_add(0, pairs.point, e * vals[:, 3])
             den = p.new_zeros(chunk.shape[0]).index_add(0, pairs.point, e)
             s = num / den.clamp_min(1e-30)
@@ -148,6 +209,21 @@ def _gradient_autograd(
             return None
         grads.append(torch.where(pairs.observed[:, None], g, torch.zeros_like(g)))
     return torch.cat(grads) if grads else p_W.new_zeros((0, 3))
+
+
+def _pair_outputs(
+    bank: Any, index: FieldIndex, field: torch.Tensor, pp: torch.Tensor, cfg: QueryConfig
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Differentiable raw outputs and prior coverage of pairs: without padding the encoding
+    for a ``FieldBank``, else by ``bank.forward`` on equal-length rows."""
+    if isinstance(bank, FieldBank):
+        return pair_outputs(bank, field, pp)
+    bounds = (len(index), int(bank.capacity))
+    if getattr(bank, "prior", None) is None:
+        vals = evaluate_pairs(bank.forward, field, pp, cfg.infer_batch_points, *bounds)
+        return vals, vals.new_ones(vals.shape[0])
+    vals = evaluate_pairs(_with_coverage(bank), field, pp, cfg.infer_batch_points, *bounds, 5)
+    return vals[:, :4], vals[:, 4]
 
 
 def _with_coverage(bank: Any):

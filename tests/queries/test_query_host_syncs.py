@@ -1,0 +1,119 @@
+"""The GPU query path does not round-trip through the host (issue 17).
+
+``HostSyncCounter`` counts, on CPU, the calls that would block on CUDA. With the numba kernels
+off and the device-side neighbour search forced, the CPU runs the code the GPU runs; the pair
+count is not read back (``blend.COUNT_PAIRS_ON`` as on a GPU). After a warm-up (index and
+caches built once per map version), each chunk of an SDF query may read its answer back once.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from ngm_service.bench.sdf_speed import _observe_floor
+from ngm_service.core.host_sync import HostSyncCounter
+from ngm_service.core.types import Intrinsics, Keyframe
+from ngm_service.map.config import EncodingConfig, MapConfig, PriorConfig
+from ngm_service.map.field_bank import FieldBank
+from ngm_service.map.neighbours import FieldIndex
+from ngm_service.queries import blend, sdf
+from ngm_service.queries.config import QueryConfig
+from ngm_service.queries.sdf import query_sdf
+
+CFG = QueryConfig(cpu_kernels=False, chunk_points=262_144)
+ENCODING = EncodingConfig(levels=4, log2_table_size=8, compile="off")
+
+
+@pytest.fixture(autouse=True)
+def gpu_pair_policy(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Pairs keep their fixed shape, as on a GPU (no count read back)."""
+    monkeypatch.setattr(blend, "COUNT_PAIRS_ON", frozenset())
+
+
+def _bank(prior: bool) -> FieldBank:
+    cfg = MapConfig(encoding=ENCODING, prior=PriorConfig(enabled=prior))
+    bank = FieldBank(cfg, "cpu", seed=3)
+    rng = np.random.default_rng(2)
+    ids = bank.add_fields(
+        torch.as_tensor(rng.uniform(0, 3, (30, 3)), dtype=torch.float32), [0] * 30
+    )
+    if prior:  # a prior that saw nothing answers every point unobserved
+        _observe_floor(bank, ids, 1.5)
+    with torch.no_grad():  # outputs that differ between fields (the prior's residual is 0)
+        bank.params["b2"][:30] += torch.randn(30, 4, generator=torch.Generator().manual_seed(0))
+    return bank
+
+
+def _points(n: int = 1000) -> np.ndarray:
+    return np.random.default_rng(0).uniform(-0.5, 3.5, (n, 3)).astype(np.float32)
+
+
+def _syncs(fn) -> HostSyncCounter:
+    fn()  # warm-up: index, device copies of the centres, alive count
+    with HostSyncCounter() as counter:
+        fn()
+    return counter
+
+
+@pytest.mark.parametrize("prior", [False, True])
+@pytest.mark.parametrize(
+    "kw", [{}, {"with_color": True}, {"with_grad": True}, {"with_grad": True, "with_color": True}]
+)
+def test_sdf_query_reads_back_once_per_chunk(prior: bool, kw: dict) -> None:
+    bank = _bank(prior)
+    index = FieldIndex(bank, kernels=False, device_search=True)
+    p = _points()
+    counter = _syncs(lambda: query_sdf(bank, index, p, CFG, **kw))
+    assert counter.count <= 1, counter.report()
+    assert not sdf._NO_POSITION_GRAD.get(bank, False)  # the gradient was autograd's
+
+
+def test_each_chunk_reads_back_once() -> None:
+    bank = _bank(prior=True)
+    index = FieldIndex(bank, kernels=False, device_search=True)
+    cfg = CFG.model_copy(update={"chunk_points": 1024})
+    counter = _syncs(lambda: query_sdf(bank, index, _points(3000), cfg, with_color=True))
+    assert counter.count <= 3, counter.report()
+
+
+@pytest.mark.parametrize("prior", [False, True])
+def test_device_path_matches_the_host_path(prior: bool, monkeypatch) -> None:
+    """Device search + padded pairs give the kd-tree + counted pairs' answer."""
+    bank = _bank(prior)
+    p = _points(2000)
+    device = query_sdf(
+        bank, FieldIndex(bank, kernels=False, device_search=True), p, CFG, with_grad=True,
+        with_color=True,
+    )  # fmt: skip
+    monkeypatch.setattr(blend, "COUNT_PAIRS_ON", frozenset({"cpu"}))
+    host = query_sdf(
+        bank, FieldIndex(bank, kernels=False, device_search=False), p, CFG, with_grad=True,
+        with_color=True,
+    )  # fmt: skip
+    assert 0.2 < device.observed.mean() < 1.0  # both inside and outside points
+    np.testing.assert_array_equal(device.observed, host.observed)
+    np.testing.assert_allclose(device.sdf_m, host.sdf_m, atol=1e-6)
+    np.testing.assert_allclose(device.grad, host.grad, atol=1e-4)
+    assert np.abs(device.color.astype(int) - host.color).max() <= 1
+
+
+def test_mapper_sdf_reads_back_once() -> None:
+    from ngm_service.engine.mapper import Mapper
+    from ngm_service.training.config import TrainingConfig
+
+    map_cfg = MapConfig(encoding=ENCODING)
+    train_cfg = TrainingConfig(fields_per_step=2, rays_per_field=16)
+    mapper = Mapper(map_cfg, train_cfg, CFG, device="cpu", seed=0)
+    K = Intrinsics(16.0, 16.0, 15.5, 11.5, 32, 24)
+    rgb = np.full((24, 32, 3), 120, np.uint8)
+    depth = np.full((24, 32), 1.5, np.float32)
+    mapper.add_keyframe(Keyframe(1, 0.0, rgb, depth, K, np.eye(4)))
+    mapper.index.device_search = True
+    # points around the wall at 1.5 m in front of the camera
+    p = np.random.default_rng(1).uniform((-1, -1, 0.5), (1, 1, 2.5), (1000, 3)).astype(np.float32)
+    for kw in ({}, {"with_grad": True, "with_color": True}):
+        counter = _syncs(lambda kw=kw: mapper.sdf(p, **kw))
+        assert counter.count <= 1, counter.report()
+    assert mapper.sdf(p).observed.any()
