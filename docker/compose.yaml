@@ -16,6 +16,8 @@ services:
     # (and the top-level `secrets: {ngm_users: {file: ./users.txt}}`).
     command: ["serve", "--profile", "cpu", "--data-dir", "/data", "--map-id", "default",
               "--insecure"]
+    # exit 70 after a device fault (docs/deployment.md, "Restarts"): restart, the log replays
+    restart: on-failure
     volumes:
       - ngm-data:/data
       # numba's compiled kernels (loaded with pickle): mounted by the service only

@@ -189,6 +189,7 @@ def serve(args: argparse.Namespace, settings: NgmSettings) -> int:
         signal.signal(sig, lambda *_: stop.set())
     import zenoh
 
+    from ngm_service.engine.device_fault import EXIT_DEVICE_FAULT
     from ngm_service.storage.data_dir import DataDirError, check_data_dir
     from ngm_service.transport.security import InsecureListenError
 
@@ -213,6 +214,8 @@ def serve(args: argparse.Namespace, settings: NgmSettings) -> int:
         settings.profile,
         service.endpoint,
     )
+    faults = service.engine.faults
+    faults.add_listener(lambda _: stop.set())  # a device fault: stop now, a supervisor restarts
     try:
         while not stop.wait(settings.engine.status_interval_s):
             try:
@@ -222,6 +225,9 @@ def serve(args: argparse.Namespace, settings: NgmSettings) -> int:
     finally:
         logger.info("shutting down")
         service.close()
+    if faults.tripped:
+        logger.critical("stopped after a device fault (exit %d)", EXIT_DEVICE_FAULT)
+        return EXIT_DEVICE_FAULT
     logger.info("bye")
     return 0
 

@@ -45,3 +45,28 @@ def choose_device(preference: DevicePreference = "auto"):
     if preference == "cuda":
         raise RuntimeError("device 'cuda' requested but no usable CUDA device is present")
     return torch.device("cpu")
+
+
+_FAULT_MARKERS = (
+    "CUDA error",
+    "device-side assert",
+    "illegal memory access",
+    "CUBLAS_STATUS",
+    "CUDNN_STATUS",
+    "cuDNN error",
+    "unspecified launch failure",
+)
+
+
+def is_device_fault(exc: BaseException) -> bool:
+    """True for an error of the accelerator itself (a device-side assert, an illegal memory
+    access, a lost device): CUDA's context is unusable afterwards, so the process must stop
+    and be restarted (the write-ahead log loses nothing). Out of memory is not one: the
+    allocator recovers, and the memory guard refuses work before it."""
+    import torch
+
+    if isinstance(exc, torch.OutOfMemoryError):
+        return False
+    if isinstance(exc, (torch.AcceleratorError, torch.cuda.CudaError)):
+        return True
+    return isinstance(exc, RuntimeError) and any(m in str(exc) for m in _FAULT_MARKERS)

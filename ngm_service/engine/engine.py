@@ -120,6 +120,8 @@ class MappingEngine:
         )
         if cfg.query_thread:
             mapper.write_guard = lock.write  # the optimizer's write-back of each step
+        self.faults = self._worker.faults  # a device fault stops it all (engine.device_fault)
+        self.faults.add_listener(lambda _: self._halt())
         self._stop = threading.Event()
         self._drain = threading.Event()
         self._thread: threading.Thread | None = None
@@ -194,6 +196,11 @@ class MappingEngine:
         if self._journal is not None:
             self._journal.close()
 
+    def _halt(self) -> None:
+        self._accepting = False
+        self._stop.set()
+        self._lanes.wake.set()
+
     @property
     def running(self) -> bool:
         """True while the worker accepts commands."""
@@ -205,6 +212,8 @@ class MappingEngine:
         except Exception:  # the worker catches per command; this is a bug, log it loudly
             logger.exception("engine worker died")
             self._accepting = False
+            return
+        if self.faults.tripped:  # the device state is not to be trusted: the log has it all
             return
         if self._drain.is_set() and self._journal is not None and self.cfg.checkpoint_on_shutdown:
             try:
@@ -333,16 +342,6 @@ class MappingEngine:
         """
         if self._thread is not None:
             raise RuntimeError("recover before starting the engine")
-        if self._journal is None:
-            return 0
-        from ngm_service.engine.restore import restore_map
+        from ngm_service.engine.restore import recover_worker
 
-        mapper = self._worker.mapper
-        try:
-            replayed = restore_map(self._journal, mapper, self._admission.ledger)
-        finally:
-            self._admission.image_size.seed(mapper)
-        if mapper.keyframe_ids():
-            self._worker.mark_has_data()
-        self._worker.version = mapper.map_version
-        return replayed
+        return recover_worker(self._journal, self._worker, self._admission)

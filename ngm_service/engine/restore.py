@@ -55,3 +55,23 @@ def restore_map(journal: Journal, mapper: Any, ledger: IngestLedger) -> int:
         data_dir,
     )
     return len(state.tail_records)
+
+
+def recover_worker(journal: Journal | None, worker: Any, admission: Any) -> int:
+    """``MappingEngine.recover``: restore the worker's map from the data dir (nothing without
+    one), seed the admission's image size from it and let training start.
+
+    Returns:
+        How many logged keyframes and graph updates were replayed after the checkpoint.
+    """
+    if journal is None:
+        return 0
+    mapper = worker.mapper
+    try:
+        replayed = restore_map(journal, mapper, admission.ledger)
+    finally:
+        admission.image_size.seed(mapper)
+    if mapper.keyframe_ids():
+        worker.mark_has_data()
+    worker.version = mapper.map_version
+    return replayed

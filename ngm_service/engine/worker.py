@@ -50,6 +50,7 @@ from ngm_service.core.errors import DeadlineExceeded, NotReady
 from ngm_service.core.thread_priority import lower_thread_priority
 from ngm_service.engine.commands import Command, Lanes, MapperLike
 from ngm_service.engine.config import EngineConfig
+from ngm_service.engine.device_fault import DeviceFaultLatch
 from ngm_service.engine.map_lock import MapLock
 from ngm_service.engine.query_batch import answer_batch
 from ngm_service.engine.sdf_chunks import SdfChunks
@@ -101,6 +102,8 @@ class Worker(LaneService, CommandExecution):
         self.started_s = time.monotonic()
         self._save = save
         self.on_event = on_event
+        self.faults = DeviceFaultLatch()
+        """Tripped by the first device fault: the loop ends (``engine.device_fault``)."""
         self._slow: tuple[Command, SlowJob] | None = None
         self._slow_debt_s = 0.0  # slow-unit seconds not yet matched by training (time share)
         self._slow_work_s = 0.0  # seconds of work on the current slow job
@@ -144,7 +147,7 @@ class Worker(LaneService, CommandExecution):
         lower_thread_priority(self._cfg.worker_niceness)
         self._start_warm_up()
         try:
-            while not stop.is_set():
+            while not stop.is_set() and not self.faults.tripped:
                 self._lanes.wake.clear()
                 busy = self.turn(train=not drain.is_set())
                 self.version = self.mapper.map_version
@@ -256,6 +259,7 @@ class Worker(LaneService, CommandExecution):
             finished = job.step(self.mapper)
         except Exception as exc:  # the future carries it to the transport
             cmd.future.set_exception(exc)
+            self.faults.check(exc)
             return True
         if finished:
             self.version = self.mapper.map_version

@@ -64,6 +64,7 @@ class CommandExecution:
             result = run(cmd)
         except Exception as exc:  # the future carries it to the transport
             cmd.future.set_exception(exc)
+            self.faults.check(exc)
             return
         self.version = self.mapper.map_version
         if result is not _DEFERRED:

@@ -116,6 +116,7 @@ class LaneService:
         except Exception as exc:  # the future carries it to the transport
             self._slow = None
             cmd.future.set_exception(exc)
+            self.faults.check(exc)
         return True
 
     def _abort_slow(self, exc: Exception) -> None:
@@ -157,8 +158,9 @@ class LaneService:
         except NotReady:
             self._has_data = False
             return False
-        except Exception:  # a failing step must not kill the worker; it is logged once per step
-            logger.exception("training step failed")
+        except Exception as exc:  # a failing step must not kill the worker (unless the device
+            if not self.faults.check(exc):  # failed: then nothing can run any more)
+                logger.exception("training step failed")
             self._fail_lockstep()
             return False
         now = time.perf_counter()
