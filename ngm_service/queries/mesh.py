@@ -18,6 +18,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from ngm_service.core.transfer import read_back, upload
 from ngm_service.core.types import MeshResult
 from ngm_service.map.neighbours import FieldIndex
 from ngm_service.queries import mesh_blocks as mb
@@ -259,19 +260,21 @@ def _query_unique(
     seen: Callable[[torch.Tensor], torch.Tensor] | None = None,
     prior_only: bool = False,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """SDF (metres, NaN = unobserved) at unique lattice indices: (unique idx, sdf, inverse)."""
+    """SDF (metres, NaN = unobserved) at unique lattice indices: (unique idx, sdf, inverse).
+
+    Unseen samples are evaluated too and masked on the device, so that the answer comes back
+    in one read (issue 17; the coarse pass, the only one with ``seen``, has few samples).
+    """
     lo = idx.min(0)
     extent = idx.max(0) - lo + 1
     flat, inverse = np.unique(mb.encode(idx, lo, extent), return_inverse=True)
     uniq = np.stack(np.unravel_index(flat, tuple(int(e) for e in extent)), 1) + lo
-    p_W = torch.from_numpy((uniq * spacing_m).astype(np.float32))
-    s = np.full(len(uniq), np.nan, np.float32)  # NaN = unobserved: no surface there
-    keep = np.ones(len(uniq), bool) if seen is None else seen(p_W).cpu().numpy()
-    out = blend(bank, index, p_W[torch.from_numpy(keep)], cfg, prior_only=prior_only)
-    vals = out.s.cpu().numpy() * float(bank.truncation_m)
-    vals[~out.observed.cpu().numpy()] = np.nan  # outside every field
-    s[keep] = vals
-    return uniq, s.astype(np.float32), inverse.reshape(-1)
+    p_W = upload(torch.from_numpy((uniq * spacing_m).astype(np.float32)), bank.device)
+    out = blend(bank, index, p_W, cfg, prior_only=prior_only)
+    ok = out.observed if seen is None else out.observed & seen(p_W)
+    # NaN = unobserved (outside every field, or unseen): no surface there
+    s = torch.where(ok, out.s * float(bank.truncation_m), torch.nan)
+    return uniq, read_back(s), inverse.reshape(-1)
 
 
 def _compute_blocks(

@@ -116,8 +116,8 @@ def _try_autograd(
 
 
 def to_uint8(rgb: torch.Tensor) -> np.ndarray:
-    """Raw colour in [0, 1] (clamped) to uint8."""
-    return (rgb.clamp(0.0, 1.0) * 255.0 + 0.5).to(torch.uint8).cpu().numpy()
+    """Raw colour in [0, 1] (clamped) to uint8, on the host (one read)."""
+    return read_back((rgb.clamp(0.0, 1.0) * 255.0 + 0.5).to(torch.uint8))
 
 
 def sdf_gradient(bank: Any, index: FieldIndex, p_W: torch.Tensor, cfg: QueryConfig) -> torch.Tensor:

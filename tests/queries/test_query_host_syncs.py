@@ -117,3 +117,33 @@ def test_mapper_sdf_reads_back_once() -> None:
         counter = _syncs(lambda kw=kw: mapper.sdf(p, **kw))
         assert counter.count <= 1, counter.report()
     assert mapper.sdf(p).observed.any()
+
+
+@pytest.mark.parametrize("voxel_m", [0.05, 0.02])  # fine samples only; coarse pass first
+def test_mesh_batch_reads_each_sdf_grid_back_once(voxel_m: float, monkeypatch) -> None:
+    """A batch of blocks: one read per SDF evaluation (coarse pass, fine samples) and one
+    for the colours of its vertices; marching cubes runs on the host."""
+    from qstandin import AnalyticBank, grid_centers
+
+    from ngm_service.queries import mesh
+    from ngm_service.queries.mesh import extract_mesh_steps
+
+    monkeypatch.setattr(FieldIndex, "searches_on_device", lambda self: True)
+    bank = AnalyticBank(grid_centers((-1, -1, -1), (1, 1, 1), 1.0) + 0.05, sphere=((0, 0, 0), 0.7))
+    cfg = QueryConfig(cpu_kernels=False, mesh_min_iterations=0, mesh_blocks_per_step=4)
+    grid = mesh.mb.make_grid(voxel_m, cfg.mesh_block_cells, cfg.mesh_coarse_factor, 0.1, 1.25)
+    evaluations = 2 if grid.factor > 1 else 1
+    steps = extract_mesh_steps(bank, cfg, voxel_size_m=voxel_m, unit_s=10.0)
+    next(steps)  # set-up: the candidate blocks and the mesh's own field index
+    batches, faces = 0, 0
+    while True:
+        with HostSyncCounter() as counter:
+            try:
+                next(steps)
+            except StopIteration as done:
+                faces = len(done.value.faces)
+                break
+        batches += 1
+        assert counter.count <= evaluations + 1, counter.report()
+        assert all(e.where.endswith("read_back") for e in counter.events), counter.report()
+    assert batches >= 2 and faces > 0
