@@ -1,16 +1,19 @@
 #!/usr/bin/env bash
-# GPU check (issue 5): the `paper` profile on CUDA over a fixed synthetic sequence, plus the
-# CPU-vs-CUDA parity tests in tests/gpu. Prints ONE JSON object on stdout (FPS, points/s, F1) and
-# appends it to benchmarks/results/<date>-gpu_check.json (kind "gpu_check").
+# GPU check (issue 17): on CUDA, `ngm-bench speed` of the cpu and paper profiles (training and
+# SDF throughput), the same bench on the CPU as the baseline, `ngm-bench live` of the paper
+# profile (F1 of the map streamed at 30 Hz through a real service), and tests/gpu (parity, the
+# engine end to end, host syncs). Prints ONE JSON object on stdout (the numbers, the bars of
+# issue 17 and whether each is met) and appends it to benchmarks/results/<date>-gpu_check.json
+# (kind "gpu_check"). Fails (exit 1) when a run failed, torch.compile fell back to eager, a
+# test failed or a bar is not met.
 #
 # Installs nothing: it needs a CUDA machine with this repository installed (torch with CUDA).
-# Without CUDA it prints {"skipped": true, ...} and exits 0. Budget: at most 8 minutes
-# (quality run 330 s + parity tests 120 s, each under `timeout`). FPS = frames / training seconds
-# when ngm-bench reports no fps of its own.
+# Without CUDA it prints {"skipped": true, ...} and exits 0. Budget: at most 10 minutes
+# (speed 2 x 150 s, live 150 s, tests 150 s, each under `timeout`; about 6 in practice).
 #
 # Usage: bash benchmarks/gpu_check.sh [--no-record]
 # Env:   NGM_GPU_CHECK_SCENE (default below), PYTHON (default: .venv/bin/python, else python3),
-#        NGM_GPU_CHECK_QUALITY_S / NGM_GPU_CHECK_TESTS_S (timeouts, seconds).
+#        NGM_GPU_CHECK_SPEED_S / NGM_GPU_CHECK_LIVE_S / NGM_GPU_CHECK_TESTS_S (timeouts, s).
 set -u -o pipefail
 
 cd "$(dirname "${BASH_SOURCE[0]}")/.." || exit 1
@@ -26,8 +29,9 @@ if ! command -v "$PYTHON" >/dev/null 2>&1; then
 fi
 BIN_DIR="$(dirname "$(command -v "$PYTHON")")"
 SCENE="${NGM_GPU_CHECK_SCENE:-synthetic:room?frames=300&seed=0}"
-QUALITY_S="${NGM_GPU_CHECK_QUALITY_S:-330}"
-TESTS_S="${NGM_GPU_CHECK_TESTS_S:-120}"
+SPEED_S="${NGM_GPU_CHECK_SPEED_S:-150}"
+LIVE_S="${NGM_GPU_CHECK_LIVE_S:-150}"
+TESTS_S="${NGM_GPU_CHECK_TESTS_S:-150}"
 WORK="$(mktemp -d)"
 trap 'rm -rf "$WORK"' EXIT
 START=$(date +%s)
@@ -82,42 +86,21 @@ if [[ "$OK" != "true" ]]; then
   exit 0
 fi
 
-# 2. The paper profile on CUDA over the fixed sequence (the settings honour NGM_DEVICE).
-echo "gpu_check: $GPU_NAME: ngm-bench quality --profile paper --scene '$SCENE'" >&2
-# --max-minutes lets the run stop ingesting and still mesh + evaluate; timeout is the backstop.
-BENCH_ARGS=(quality --profile paper --device cuda --scene "$SCENE" --max-minutes 4 --json)
-[[ $RECORD -eq 1 ]] || BENCH_ARGS+=(--no-record)
-NGM_DEVICE=cuda timeout "$QUALITY_S" "$BIN_DIR/ngm-bench" "${BENCH_ARGS[@]}" \
-  >"$WORK/quality.out" 2>"$WORK/quality.err"
-QUALITY_RC=$?
-# The first JSON value printed (a record or a list of them): fps, points/s, F1 as JSON literals.
-METRICS="$("$PYTHON" - "$WORK/quality.out" <<'PY'
-import json, sys
-text = open(sys.argv[1], encoding="utf-8").read()
-rec = None
-for start in [i for i, c in enumerate(text) if c in "{["][:200]:
-    try:
-        rec = json.JSONDecoder().raw_decode(text[start:])[0]
-        break
-    except json.JSONDecodeError:
-        continue
-if isinstance(rec, list):
-    rec = rec[-1] if rec else None
-rec = rec if isinstance(rec, dict) else {}
-def pick(*keys):
-    for k in keys:
-        if isinstance(rec.get(k), (int, float)):
-            return rec[k]
-    return None
-fps = pick("fps", "frames_per_s")
-frames, train_s = pick("frames", "n_frames"), pick("train_s")
-if fps is None and frames and train_s:
-    fps = frames / train_s  # frames mapped per second of training
-row = [fps, pick("points_per_s", "train_points_per_s"), pick("f1_5cm"), rec.get("truncated")]
-print("\t".join(json.dumps(v) for v in row))
-PY
-)"
-IFS=$'\t' read -r FPS POINTS_PER_S F1 TRUNCATED <<<"${METRICS:-null	null	null	null}"
+# 2. Throughput of both profiles on CUDA, the CPU baseline from the same command, and the live
+#    F1 of the paper profile (streamed at 30 Hz through a real service; NGM_DEVICE=cuda).
+run_bench() {  # run_bench NAME TIMEOUT_S ARGS...: $WORK/NAME.out / .err / .rc
+  local name=$1 limit=$2
+  shift 2
+  timeout "$limit" "$BIN_DIR/ngm-bench" "$@" >"$WORK/$name.out" 2>"$WORK/$name.err"
+  echo $? >"$WORK/$name.rc"
+}
+echo "gpu_check: $GPU_NAME: ngm-bench speed (cpu + paper on CUDA, cpu on CPU), live (paper)" >&2
+NGM_DEVICE=cuda run_bench speed_cuda "$SPEED_S" speed --profiles cpu,paper --device cuda \
+  --json --no-record
+run_bench speed_cpu "$SPEED_S" speed --profiles cpu --device cpu --json --no-record
+NGM_DEVICE=cuda run_bench live "$LIVE_S" live --scene "$SCENE" --profile paper --settle-s 10 \
+  --json --no-record --quiet
+mapfile -t METRICS < <("$PYTHON" benchmarks/gpu_check_summary.py "$WORK")
 
 # 3. CPU-vs-CUDA parity tests (exit 5 = none collected counts as a pass).
 if [[ -d tests/gpu ]]; then
@@ -129,19 +112,27 @@ else
   PYTEST_RC=5
   PYTEST_SUMMARY="tests/gpu not found"
 fi
-QUALITY_TAIL="$(tail -n 3 "$WORK/quality.err" | tr -d '"\\' | tr '\n' ' ' | cut -c1-300)"
 # torch.compile falls back to eager with only a warning (core/compiled.py): on a card that is a
 # failure of this check (the CUDA image needs a compiler and Python headers for Triton).
-FALLBACKS="$(grep -c 'torch.compile of .* failed, using eager' "$WORK/quality.err" || true)"
+FALLBACKS="$(cat "$WORK"/*.err 2>/dev/null | grep -c 'torch.compile of .* failed, using eager')"
 COMPILED=true
 [[ "${FALLBACKS:-0}" -gt 0 ]] && COMPILED=false
 [[ $COMPILED == true ]] || echo "gpu_check: FAILED: $FALLBACKS torch.compile fallbacks to eager" >&2
+RUNS_OK=true
+for name in speed_cuda speed_cpu live; do
+  if [[ "$(cat "$WORK/$name.rc" 2>/dev/null)" != "0" ]]; then
+    RUNS_OK=false
+    echo "gpu_check: FAILED: ngm-bench $name: $(tail -n 3 "$WORK/$name.err" | tr '\n' ' ')" >&2
+  fi
+done
+BARS_MET=false
+printf '%s\n' "${METRICS[@]}" | grep -qx 'bars_met=true' && BARS_MET=true
+[[ $BARS_MET == true ]] || echo "gpu_check: a bar of issue 17 is not met (see \"bars\")" >&2
 
 emit skipped=false device=cuda "gpu_name=$GPU_NAME" "torch=$TORCH" "cuda=$CUDA" \
-  "scene=$SCENE" profile=paper "fps=$FPS" "points_per_s=$POINTS_PER_S" "f1_5cm=$F1" \
-  "truncated=$TRUNCATED" "quality_rc=$QUALITY_RC" "compiled=$COMPILED" \
-  "compile_fallbacks=${FALLBACKS:-0}" \
-  "quality_stderr_tail=$QUALITY_TAIL" "pytest_rc=$PYTEST_RC" "pytest=$PYTEST_SUMMARY" \
+  "scene=$SCENE" "${METRICS[@]}" "compiled=$COMPILED" "compile_fallbacks=${FALLBACKS:-0}" \
+  "runs_ok=$RUNS_OK" "pytest_rc=$PYTEST_RC" "pytest=$PYTEST_SUMMARY" \
   "wall_s=$(( $(date +%s) - START ))"
-# Exit non-zero when something ran and failed, so CI notices; the JSON is printed either way.
-[[ $QUALITY_RC -eq 0 && $COMPILED == true && ( $PYTEST_RC -eq 0 || $PYTEST_RC -eq 5 ) ]]
+# Exit non-zero when something ran and failed or a bar is not met; the JSON is printed either way.
+[[ $RUNS_OK == true && $COMPILED == true && $BARS_MET == true \
+  && ( $PYTEST_RC -eq 0 || $PYTEST_RC -eq 5 ) ]]

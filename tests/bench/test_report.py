@@ -341,9 +341,25 @@ def test_gpu_check_cuda_path_with_fake_torch_and_bench(tmp_path: Path) -> None:
         '#!/bin/bash\nif [[ "$1 $2" == "-m pytest" ]]; then echo "3 passed in 0.1s"; exit 0; fi\n'
         f'export PYTHONPATH={tmp_path / "py"}\nexec {sys.executable} "$@"\n'
     )
+    speed = {
+        "profiles": {
+            name: {
+                "training": {"step_ms": ms, "points_per_s": pts, "compile_active": True},
+                "sdf": {
+                    "sizes": [
+                        {"points": 1000, "points_per_s": 1e6},
+                        {"points": 10**6, "points_per_s": sdf},
+                    ]
+                },
+            }
+            for name, ms, pts, sdf in (("cpu", 2.0, 1.2e7, 4e7), ("paper", 5.0, 2.5e7, 6e7))
+        }
+    }
+    live = {"end_f1_5cm": 0.91, "settled_f1_5cm": 0.93, "frames": 300}
     (bin_dir / "ngm-bench").write_text(
         '#!/bin/bash\necho "device=$NGM_DEVICE $*" >&2\necho log line\n'
-        'echo \'[{"fps": 12.5, "points_per_s": 1e6, "f1_5cm": 0.91}]\'\n'
+        f"if [[ $1 == speed ]]; then echo '{json.dumps(speed)}'; fi\n"
+        f"if [[ $1 == live ]]; then echo '{json.dumps(live)}'; fi\n"
     )
     for f in bin_dir.iterdir():
         f.chmod(0o755)
@@ -351,9 +367,26 @@ def test_gpu_check_cuda_path_with_fake_torch_and_bench(tmp_path: Path) -> None:
     out = _bash(str(GPU_CHECK), "--no-record", env=env)
     rec = json.loads(out.stdout)
     assert rec["skipped"] is False and rec["gpu_name"] == "Fake GPU" and rec["device"] == "cuda"
-    assert (rec["fps"], rec["points_per_s"], rec["f1_5cm"]) == (12.5, 1e6, 0.91), out.stderr
-    assert (
-        rec["quality_rc"] == 0
-        and "device=cuda quality --profile paper --device cuda" in (rec["quality_stderr_tail"])
-    )
+    paper = rec["cuda_paper_profile"]
+    assert (paper["train_points_per_s"], paper["fps_at_5_iterations"]) == (2.5e7, 40.0)
+    assert paper["sdf_points_per_s"] == 6e7 and rec["cpu_baseline"]["step_ms"] == 2.0
+    assert rec["live_paper"]["end_f1_5cm"] == 0.91 and rec["f1_5cm"] == 0.91, out.stderr
+    assert rec["bars_met"] is True and all(b["met"] for b in rec["bars"].values())
+    runs = {k: v["stderr_tail"] for k, v in rec["runs"].items()}
+    assert "device=cuda speed --profiles cpu,paper --device cuda" in runs["speed_cuda"]
+    assert "device= speed --profiles cpu --device cpu" in runs["speed_cpu"]
+    assert "device=cuda live --scene" in runs["live"] and rec["runs_ok"] is True
     assert out.returncode == 0 and rec["pytest_rc"] == 0 and rec["pytest"] == "3 passed in 0.1s"
+
+
+def test_gpu_check_summary_flags_an_unmet_bar(tmp_path: Path) -> None:
+    sys.path.insert(0, str(ROOT / "benchmarks"))
+    try:
+        from gpu_check_summary import summary
+    finally:
+        sys.path.pop(0)
+    speed = {"profiles": {"paper": {"training": {"step_ms": 50.0, "points_per_s": 2e6}}}}
+    (tmp_path / "speed_cuda.out").write_text("progress line\n" + json.dumps(speed))
+    rec = summary(tmp_path)
+    assert rec["bars"]["fps_at_5_iterations_paper"] == {"bar": 30.0, "value": 4.0, "met": False}
+    assert rec["bars"]["sdf_points_per_s_paper"]["met"] is False and rec["bars_met"] is False
