@@ -58,8 +58,9 @@ def test_compiled_forward_matches_eager_on_cuda() -> None:
     p_W = eager.centers_W()[ids][:, None] + torch.rand(3, 1024, 3) - 0.5
     compiled.warm_up(3, 1024)
     out = compiled.infer(ids.cuda(), p_W.cuda()).cpu()
-    if not compiled.encoding.compile_active:
-        pytest.skip("torch.compile is unavailable here; the eager fallback was used")
+    # on a card the compile must work (the CUDA image has a compiler and Python headers): an
+    # eager fallback is a failure here, not a skip
+    assert compiled.encoding.compile_active, "torch.compile fell back to eager on CUDA"
     torch.testing.assert_close(out, eager.forward(ids, p_W), atol=1e-4, rtol=1e-4)
 
 
@@ -73,7 +74,19 @@ class _Source:
         self._T[1, 0, 3] = 0.5
         self._intr = torch.tensor([[16.0, 16.0, 15.5, 11.5]] * 2)
         self._depth = torch.full((2, 24, 32), 3.0)
-        self._rgb = torch.rand(2, 24, 32, 3, generator=torch.Generator().manual_seed(0))
+        g = torch.Generator().manual_seed(0)
+        self._rgb = torch.randint(0, 256, (2, 24, 32, 3), generator=g, dtype=torch.uint8)
+        self.version = 0
+        self.depth_unit_m = 0.0  # float metres
+
+    def rows(self, slots):
+        return slots
+
+    def image_tables(self):
+        return self._rgb, self._depth
+
+    def row_generations(self):
+        return {0: 0, 1: 0}
 
     def __len__(self) -> int:
         return 2
@@ -94,7 +107,7 @@ class _Source:
         return self._depth[slots, v, u]
 
     def rgb_at(self, slots, v, u):
-        return self._rgb[slots, v, u]
+        return self._rgb[slots, v, u].float() / 255.0
 
 
 def test_training_step_parity() -> None:
@@ -108,7 +121,9 @@ def test_training_step_parity() -> None:
     trainers = [Trainer(b, cfg, tcfg) for b in banks]
     batch = trainers[0].sample(_Source())
     assert batch is not None and bool(batch.field_valid.all())
-    gpu_batch = type(batch)(**{k: v.cuda() for k, v in vars(batch).items()})
+    gpu_batch = type(batch)(
+        **{k: v.cuda() if torch.is_tensor(v) else v for k, v in vars(batch).items()}
+    )
     r_cpu = trainers[0].step_on(batch)
     r_gpu = trainers[1].step_on(gpu_batch)
     assert r_cpu.touched_field_ids == r_gpu.touched_field_ids
