@@ -16,9 +16,9 @@ from collections.abc import Sequence
 import torch
 from torch import Tensor
 
-from ngm_service.core.errors import IncompatibleState
 from ngm_service.core.growth import grown
 from ngm_service.map import pair_inference
+from ngm_service.map.bank_state import check_prior, check_shapes
 from ngm_service.map.config import MapConfig
 from ngm_service.map.encoding import make_encoding
 from ngm_service.map.prior import FieldPrior
@@ -300,8 +300,8 @@ class FieldBank:
             IncompatibleState: The state's tables or MLPs have other shapes than these settings
                 give (e.g. another number of encoding levels); nothing is changed.
         """
-        self._check_shapes(d)
-        self._check_prior(d)
+        check_shapes(dict(self._shapes()), self.encoding.levels, d)
+        check_prior(self.prior is not None, d)
         dev = self.device
         self.capacity = int(d["capacity"])
         self.version = int(d["version"])
@@ -315,29 +315,6 @@ class FieldBank:
         self._gen.set_state(d["generator"])
         if self.prior is not None:
             self.prior.load_state_dict(d["prior"])
-
-    def _check_shapes(self, d: dict) -> None:
-        want = dict(self._shapes())
-        want["shift"] = (self.encoding.levels, 3)
-        got = {k: tuple(v.shape[1:]) for k, v in d["params"].items()}
-        got["shift"] = tuple(d["shift"].shape[1:])
-        bad = {k: (got.get(k), w) for k, w in want.items() if got.get(k) != w}
-        if bad:
-            detail = ", ".join(f"{k} {g} (settings: {w})" for k, (g, w) in bad.items())
-            raise IncompatibleState(
-                f"stored map has other field shapes: {detail}; map.encoding (levels, "
-                "features_per_level, log2_table_size) and map.hidden_dim must match the "
-                "settings it was written with (or use another data dir)"
-            )
-
-    def _check_prior(self, d: dict) -> None:
-        stored = d.get("prior") is not None
-        if stored != (self.prior is not None):
-            raise IncompatibleState(
-                f"stored map was written with map.prior.enabled={stored}, the settings say "
-                f"{self.prior is not None}: with the prior the networks hold only a residual, so "
-                "the two cannot be mixed (set map.prior.enabled as it was, or use another data dir)"
-            )
 
     def memory_mb(self) -> float:
         """Allocated bytes of parameters, moments and per-slot buffers, MiB."""
