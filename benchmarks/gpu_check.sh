@@ -9,7 +9,7 @@
 #
 # Installs nothing: it needs a CUDA machine with this repository installed (torch with CUDA).
 # Without CUDA it prints {"skipped": true, ...} and exits 0. Budget: at most 10 minutes
-# (speed 2 x 150 s, live 150 s, tests 150 s, each under `timeout`; about 6 in practice).
+# (speed 2 x 150 s, live 180 s, tests 120 s, each under `timeout`; about 6 in practice).
 #
 # Usage: bash benchmarks/gpu_check.sh [--no-record]
 # Env:   NGM_GPU_CHECK_SCENE (default below), PYTHON (default: .venv/bin/python, else python3),
@@ -30,8 +30,8 @@ fi
 BIN_DIR="$(dirname "$(command -v "$PYTHON")")"
 SCENE="${NGM_GPU_CHECK_SCENE:-synthetic:room?frames=300&seed=0}"
 SPEED_S="${NGM_GPU_CHECK_SPEED_S:-150}"
-LIVE_S="${NGM_GPU_CHECK_LIVE_S:-150}"
-TESTS_S="${NGM_GPU_CHECK_TESTS_S:-150}"
+LIVE_S="${NGM_GPU_CHECK_LIVE_S:-180}"
+TESTS_S="${NGM_GPU_CHECK_TESTS_S:-120}"
 WORK="$(mktemp -d)"
 trap 'rm -rf "$WORK"' EXIT
 START=$(date +%s)
