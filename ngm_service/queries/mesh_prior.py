@@ -224,17 +224,20 @@ def prior_block_volumes(
     return out
 
 
-def prior_gradient(bank: Any, index: Any, cfg: Any, p_W: torch.Tensor, eps_m: float) -> np.ndarray:
-    """float32 ``[N, 3]`` gradient (per metre) of the blended prior s at points: central
-    differences ``eps_m`` apart of each field's prior, with the point's own blending weights
-    (numba kernel on CPU, else differences of ``blend(prior_only=True)``)."""
+def prior_gradient(
+    bank: Any, index: Any, cfg: Any, p_W: torch.Tensor, eps_m: float
+) -> torch.Tensor:
+    """float32 ``[N, 3]`` gradient (per metre) of the blended prior s at points, on the
+    points' device: central differences ``eps_m`` apart of each field's prior, with the
+    point's own blending weights (numba kernel on CPU, else differences of
+    ``blend(prior_only=True)``, which stay on the device: nothing is read back, issue 17)."""
     from ngm_service.map import cpu_kernels
     from ngm_service.queries.blend import blend, search_radius_m
 
-    pts = p_W.detach().cpu().float().contiguous()
     if cfg.cpu_kernels and bank.device.type == "cpu" and cpu_kernels.ready() is not None:
         from ngm_service.map import numba_prior
 
+        pts = p_W.detach().cpu().float().contiguous()
         ids, dist = index.knn(pts.numpy(), cfg.knn, max_distance_m=search_radius_m(bank, cfg))
         grad = np.zeros((pts.shape[0], 3), np.float32)
         f32, prior = np.float32, bank.prior
@@ -244,8 +247,10 @@ def prior_gradient(bank: Any, index: Any, cfg: Any, p_W: torch.Tensor, eps_m: fl
             f32(cfg.distance_factor), f32(cfg.skip_weight), f32(eps_m),
             prior.tsdf.numpy().reshape(-1), prior.weight.numpy().reshape(-1), int(prior.n), grad,
         )  # fmt: skip
-        return grad
-    steps = torch.eye(3) * eps_m
-    probes = torch.cat([pts + d for d in steps] + [pts - d for d in steps])
-    s = blend(bank, index, probes, cfg, prior_only=True).s.cpu().numpy().reshape(6, -1)
-    return ((s[:3] - s[3:]) / (2 * eps_m)).T.astype(np.float32)
+        return torch.from_numpy(grad)
+    p = p_W.detach().float()
+    eye = torch.eye(3, dtype=p.dtype, device=p.device) * eps_m
+    steps = torch.cat([eye, -eye])  # +x, +y, +z, -x, -y, -z: one blend of all six probes
+    probes = (p[None] + steps[:, None, :]).reshape(-1, 3)
+    s = blend(bank, index, probes, cfg, prior_only=True).s.reshape(6, -1)
+    return ((s[:3] - s[3:]) / (2 * eps_m)).T.contiguous()

@@ -9,13 +9,13 @@ from typing import Any
 import numpy as np
 import torch
 
+from ngm_service.core.transfer import read_back, upload
 from ngm_service.core.types import MeshResult
 from ngm_service.map.neighbours import FieldIndex
 from ngm_service.queries import mesh_blocks as mb
 from ngm_service.queries.blend import blend
 from ngm_service.queries.config import QueryConfig
 from ngm_service.queries.mesh_prior import prior_gradient
-from ngm_service.queries.sdf import to_uint8
 
 
 @dataclass
@@ -81,17 +81,24 @@ def finish_blocks(
     """Blended colour of every new vertex (one query); faces with an unseen vertex dropped.
 
     ``prior_first``: the blocks were marched on the prior alone; each vertex is then moved onto
-    the zero set of prior + network (``newton_offsets``)."""
+    the zero set of prior + network (``newton_offsets``). Colours, offsets and the seen mask
+    come back from the device in one read (issue 17)."""
     parts = [b for b in out.values() if len(b.verts_idx)]
     if not parts:
         return
     p_W = torch.from_numpy(np.concatenate([b.verts_idx for b in parts]) * grid.voxel_m).float()
+    p_W = upload(p_W, torch.device(bank.device))  # once for the colour, gradient and seen mask
     full = blend(bank, index, p_W, cfg, with_color=True, coherent=True)
-    rgb = to_uint8(full.rgb)
-    offsets = None
+    # as sdf.to_uint8, kept on the device: whole numbers 0..255 are exact in float32
+    cols = [(full.rgb.clamp(0.0, 1.0) * 255.0 + 0.5).to(torch.uint8).float()]
     if prior_first:
-        offsets = newton_offsets(bank, index, cfg, p_W, full, grid.voxel_m)
-    seen = None if seen_fn is None else seen_fn(p_W, float(bank.truncation_m)).cpu().numpy()
+        cols.append(newton_offsets(bank, index, cfg, p_W, full, grid.voxel_m))
+    if seen_fn is not None:
+        cols.append(seen_fn(p_W, float(bank.truncation_m)).float()[:, None])
+    host = read_back(torch.cat(cols, 1))
+    rgb = host[:, :3].astype(np.uint8)
+    offsets = np.ascontiguousarray(host[:, 3:6]) if prior_first else None
+    seen = None if seen_fn is None else host[:, -1] > 0.5
     start = 0
     for b in parts:
         n = len(b.verts_idx)
@@ -110,17 +117,17 @@ def newton_offsets(
     p_W: torch.Tensor,
     full: Any,
     voxel_m: float,
-) -> np.ndarray:
-    """float32 ``[V, 3]``: one Newton step from vertices on the prior's zero set onto the zero
-    set of prior + network, along the prior's gradient (``mesh_prior.prior_gradient``); at
-    most one voxel, zero where unobserved."""
+) -> torch.Tensor:
+    """float32 ``[V, 3]`` on the device: one Newton step from vertices on the prior's zero set
+    onto the zero set of prior + network, along the prior's gradient
+    (``mesh_prior.prior_gradient``); at most one voxel, zero where unobserved."""
     grad = prior_gradient(bank, index, cfg, p_W, 0.1 * voxel_m)  # [V, 3] ds/dp, per metre
-    g2 = np.maximum((grad * grad).sum(1, keepdims=True), 1e-12)
-    step = -full.s.cpu().numpy()[:, None] * grad / g2
-    norm = np.linalg.norm(step, axis=1, keepdims=True)
-    step *= np.minimum(1.0, voxel_m / np.maximum(norm, 1e-12))
-    step[~full.observed.cpu().numpy() | ~np.isfinite(step).all(1)] = 0.0
-    return step.astype(np.float32)
+    g2 = (grad * grad).sum(1, keepdim=True).clamp_min(1e-12)
+    step = -full.s[:, None] * grad / g2
+    norm = torch.linalg.vector_norm(step, dim=1, keepdim=True)
+    step = step * (voxel_m / norm.clamp_min(1e-12)).clamp(max=1.0)
+    ok = full.observed[:, None] & torch.isfinite(step).all(1, keepdim=True)
+    return torch.where(ok, step, 0.0).float()
 
 
 def drop_unseen(block: Block, seen: np.ndarray) -> None:

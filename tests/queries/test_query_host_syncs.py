@@ -134,16 +134,45 @@ def test_mesh_batch_reads_each_sdf_grid_back_once(voxel_m: float, monkeypatch) -
     grid = mesh.mb.make_grid(voxel_m, cfg.mesh_block_cells, cfg.mesh_coarse_factor, 0.1, 1.25)
     evaluations = 2 if grid.factor > 1 else 1
     steps = extract_mesh_steps(bank, cfg, voxel_size_m=voxel_m, unit_s=10.0)
+    batches, faces = _count_batches(steps, evaluations + 1)
+    assert batches >= 2 and faces > 0
+
+
+def _count_batches(steps, budget: int) -> tuple[int, int]:
+    """Run a mesh generator past its set-up; every block batch must make at most ``budget``
+    counted syncs, all of them ``read_back``. Returns (batches, faces)."""
     next(steps)  # set-up: the candidate blocks and the mesh's own field index
-    batches, faces = 0, 0
+    batches = 0
     while True:
         with HostSyncCounter() as counter:
             try:
                 next(steps)
             except StopIteration as done:
-                faces = len(done.value.faces)
-                break
+                return batches, len(done.value.faces)
         batches += 1
-        assert counter.count <= evaluations + 1, counter.report()
+        assert counter.count <= budget, counter.report()
         assert all(e.where.endswith("read_back") for e in counter.events), counter.report()
+
+
+@pytest.mark.parametrize("voxel_m", [0.05, 0.02])  # fine samples only; coarse pass first
+def test_prior_first_mesh_batch_reads_each_grid_back_once(voxel_m: float, monkeypatch) -> None:
+    """The default meshing (prior on, ``mesh_prior_first``) on the torch path: the prior's SDF
+    grids (coarse pass, fine samples) come back once each; the vertex colours, the Newton
+    step onto prior + network (the prior's gradient by six probes, blended on the device)
+    and the seen mask share one read. Before: 10 counted syncs per batch at 5 cm."""
+    from ngm_service.queries import mesh
+    from ngm_service.queries.mesh import extract_mesh, extract_mesh_steps
+
+    monkeypatch.setattr(FieldIndex, "searches_on_device", lambda self: True)
+    bank = _bank(prior=True)
+    cfg = QueryConfig(cpu_kernels=False, mesh_min_iterations=0, mesh_blocks_per_step=4)
+    assert cfg.mesh_prior_first
+    grid = mesh.mb.make_grid(voxel_m, cfg.mesh_block_cells, cfg.mesh_coarse_factor, 0.1, 1.25)
+    evaluations = 2 if grid.factor > 1 else 1
+    extract_mesh(bank, None, cfg, voxel_size_m=voxel_m)  # warm-up: the alive count is cached
+    steps = extract_mesh_steps(bank, cfg, voxel_size_m=voxel_m, unit_s=10.0)
+    batches, faces = _count_batches(steps, evaluations + 1)
     assert batches >= 2 and faces > 0
+    # the Newton step ran: the network's residual moves vertices off the prior's floor
+    z = extract_mesh(bank, None, cfg, voxel_size_m=voxel_m).vertices_W[:, 2]
+    assert np.quantile(np.abs(z - 1.5), 0.9) > 1e-3
