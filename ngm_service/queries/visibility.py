@@ -11,11 +11,18 @@ from collections.abc import Callable
 
 import torch
 
+from ngm_service.core.transfer import upload
+
 DepthLookup = Callable[[torch.Tensor, torch.Tensor, torch.Tensor], torch.Tensor]
 """(keyframe rows [M], v [M], u [M]) -> depth metres [M] (0 = missing)."""
 
 _PAIRS_PER_CHUNK = 2_000_000
 _KEYFRAMES_PER_PASS = 16
+COMPACT_ON = frozenset({"cpu"})
+"""Device types on which each pass tests only the points no earlier pass saw (a ``nonzero``
+and boolean indexing: free on CPU, where it saves most of the later passes' work); elsewhere
+every pass tests every point and ORs its answer in, so that nothing waits for the device
+(issue 17; the mesh calls this once per block batch)."""
 
 
 def seen_mask(
@@ -28,7 +35,10 @@ def seen_mask(
 ) -> torch.Tensor:
     """bool [N]: a keyframe sees the point in front of (or within ``margin_m`` behind) its depth.
 
-    Keyframes are tested in passes of 16; each pass tests only the points no earlier pass saw.
+    Keyframes are tested in passes of 16; on CPU each pass tests only the points no earlier
+    pass saw (:data:`COMPACT_ON`). The poses and intrinsics are copied to the points' device
+    (asynchronously); ``depth_at`` gets keyframe rows on the poses' device and pixels on the
+    points' device, and is sync-free where it answers on the points' device.
 
     Args:
         p_W: [N, 3] points, world frame.
@@ -46,15 +56,26 @@ def seen_mask(
     if n == 0 or k == 0:
         return seen
     p_all = p_W.float()
+    # the keyframe rows index the caller's tables where those live (the store: on the host)
+    T_dev, intr_dev = upload(T_W_C, p_W.device), upload(intr, p_W.device)
+    compact = p_W.device.type in COMPACT_ON
     for k0 in range(0, k, _KEYFRAMES_PER_PASS):
-        rows = torch.arange(k0, min(k, k0 + _KEYFRAMES_PER_PASS))
+        stop = min(k, k0 + _KEYFRAMES_PER_PASS)
+        rows = torch.arange(k0, stop, device=T_W_C.device)
+        cams = (T_dev[k0:stop], intr_dev[k0:stop], rows)
+        step = max(1, _PAIRS_PER_CHUNK // len(rows))
+        if not compact:  # fixed shapes: every point, its answer ORed in
+            for start in range(0, n, step):
+                part = slice(start, start + step)
+                hit = _seen_by(p_all[part], *cams, image_hw, depth_at, margin_m)
+                seen[part] = seen[part] | hit
+            continue
         todo = torch.nonzero(~seen, as_tuple=True)[0]
         if todo.numel() == 0:
             break
-        step = max(1, _PAIRS_PER_CHUNK // len(rows))
         for start in range(0, todo.numel(), step):
             idx = todo[start : start + step]
-            hit = _seen_by(p_all[idx], T_W_C[rows], intr[rows], rows, image_hw, depth_at, margin_m)
+            hit = _seen_by(p_all[idx], *cams, image_hw, depth_at, margin_m)
             seen[idx[hit]] = True
     return seen
 
@@ -81,5 +102,8 @@ def _seen_by(
     uu = u.clamp(0, W - 1).long().reshape(-1)
     vv = v.clamp(0, H - 1).long().reshape(-1)
     kk = rows[:, None].expand(z.shape).reshape(-1)
-    d = depth_at(kk, vv, uu).to(z.device).reshape(z.shape)
+    d = depth_at(kk, vv, uu)
+    if d.device != z.device:  # a lookup on the host (the keyframe store): copied over
+        d = upload(d, z.device)
+    d = d.reshape(z.shape)
     return (inside & (d > 0) & (z <= d + margin_m)).any(0)

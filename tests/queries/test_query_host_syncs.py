@@ -176,3 +176,54 @@ def test_prior_first_mesh_batch_reads_each_grid_back_once(voxel_m: float, monkey
     # the Newton step ran: the network's residual moves vertices off the prior's floor
     z = extract_mesh(bank, None, cfg, voxel_size_m=voxel_m).vertices_W[:, 2]
     assert np.quantile(np.abs(z - 1.5), 0.9) > 1e-3
+
+
+def _room_views(k: int) -> tuple[torch.Tensor, torch.Tensor, tuple[int, int], torch.Tensor]:
+    """Poses, intrinsics, image size and depth of ``k`` keyframes of the box room."""
+    from qboxroom import render_keyframes
+
+    kfs = render_keyframes(k, 40, 30)
+    T = torch.from_numpy(np.stack([f.T_W_C for f in kfs])).float()
+    K = kfs[0].intrinsics
+    intr = torch.tensor([[K.fx, K.fy, K.cx, K.cy]] * k)
+    depth = torch.from_numpy(np.stack([f.depth_m for f in kfs])).float()
+    return T, intr, (K.height, K.width), depth
+
+
+def test_seen_mask_on_the_device_path_is_sync_free(monkeypatch) -> None:
+    """Every pass tests every point (no nonzero or boolean index) and answers as the CPU's
+    compacting passes do; two passes of keyframes."""
+    from ngm_service.queries import visibility
+
+    T, intr, hw, depth = _room_views(20)
+    p = torch.rand(5000, 3, generator=torch.Generator().manual_seed(0)) * 4.0 - 0.5
+    lookup = lambda k, v, u: depth[k, v, u]  # noqa: E731 - tables on the points' device
+    want = visibility.seen_mask(p, T, intr, hw, lookup, 0.05)
+    monkeypatch.setattr(visibility, "COMPACT_ON", frozenset())
+    with HostSyncCounter() as counter:
+        got = visibility.seen_mask(p, T, intr, hw, lookup, 0.05)
+    assert counter.count == 0, counter.report()
+    assert torch.equal(got, want) and 0 < int(want.sum()) < len(p)
+
+
+def test_culled_mesh_batch_reads_each_grid_back_once(monkeypatch) -> None:
+    """Without the prior and with ``mesh_cull_unseen``: the seen mask of the coarse samples is
+    applied on the device and that of the vertices rides with their colours."""
+    from qstandin import AnalyticBank, grid_centers
+
+    from ngm_service.queries import visibility
+    from ngm_service.queries.mesh import extract_mesh_steps
+
+    monkeypatch.setattr(FieldIndex, "searches_on_device", lambda self: True)
+    monkeypatch.setattr(visibility, "COMPACT_ON", frozenset())
+    T, intr, hw, depth = _room_views(4)
+    centre = ((1.5, 1.2, 1.0), 0.7)
+    bank = AnalyticBank(grid_centers((0.5, 0.2, 0.0), (2.5, 2.2, 2.0), 1.0) + 0.05, sphere=centre)
+
+    def seen_fn(p_W: torch.Tensor, margin_m: float) -> torch.Tensor:
+        return visibility.seen_mask(p_W, T, intr, hw, lambda k, v, u: depth[k, v, u], margin_m)
+
+    cfg = QueryConfig(cpu_kernels=False, mesh_min_iterations=0, mesh_blocks_per_step=4)
+    steps = extract_mesh_steps(bank, cfg, voxel_size_m=0.02, unit_s=10.0, seen_fn=seen_fn)
+    batches, faces = _count_batches(steps, 2 + 1)  # coarse pass, fine samples, colours
+    assert batches >= 2 and faces > 0
