@@ -159,7 +159,9 @@ def test_prior_first_mesh_batch_reads_each_grid_back_once(voxel_m: float, monkey
     """The default meshing (prior on, ``mesh_prior_first``) on the torch path: the prior's SDF
     grids (coarse pass, fine samples) come back once each; the vertex colours, the Newton
     step onto prior + network (the prior's gradient by six probes, blended on the device)
-    and the seen mask share one read. Before: 10 counted syncs per batch at 5 cm."""
+    and the seen mask share one read. Before: 9 counted syncs per warm batch at 5 cm (the
+    grid's and the colours' reads, then the vertices, the probes' s and the blended s and
+    observed mask copied to the host for a Newton step in numpy)."""
     from ngm_service.queries import mesh
     from ngm_service.queries.mesh import extract_mesh, extract_mesh_steps
 
