@@ -12,32 +12,14 @@ import time
 import numpy as np
 import pytest
 import torch
+from tiny_map import tiny_mapper, wall_keyframe
 
 from ngm_service.core.device import is_device_fault
 from ngm_service.core.errors import NotReady
-from ngm_service.core.types import Intrinsics, Keyframe
 from ngm_service.engine import GetStatus, IngestKeyframe, MappingEngine, QuerySdf
 from ngm_service.engine.config import EngineConfig
-from ngm_service.engine.mapper import Mapper
-from ngm_service.map.config import EncodingConfig, MapConfig
-from ngm_service.queries.config import QueryConfig
-from ngm_service.training.config import TrainingConfig
 
-K = Intrinsics(16.0, 16.0, 15.5, 11.5, 32, 24)
 ILLEGAL_ACCESS = "CUDA error: an illegal memory access was encountered"
-
-
-def _keyframe(kid: int) -> Keyframe:
-    T = np.eye(4)
-    T[0, 3] = 0.3 * kid
-    rgb = np.full((24, 32, 3), 120, np.uint8)
-    return Keyframe(kid, float(kid), rgb, np.full((24, 32), 1.5, np.float32), K, T)
-
-
-def _mapper() -> Mapper:
-    map_cfg = MapConfig(encoding=EncodingConfig(levels=4, log2_table_size=8, compile="off"))
-    cfg = TrainingConfig(fields_per_step=2, rays_per_field=16)
-    return Mapper(map_cfg, cfg, QueryConfig(mesh_min_iterations=0), device="cpu", seed=0)
 
 
 @pytest.mark.parametrize(
@@ -65,14 +47,14 @@ def _wait(cond, timeout_s: float = 10.0) -> bool:
 def test_a_device_fault_in_training_stops_the_engine_and_the_log_keeps_every_ack(
     tmp_path, monkeypatch, caplog
 ) -> None:
-    mapper = _mapper()
+    mapper = tiny_mapper()
     engine = MappingEngine(mapper, EngineConfig(), data_dir=tmp_path)
     engine.start()
     stopped = []
     engine.faults.add_listener(stopped.append)
     try:
         for i in range(3):
-            assert not engine.call(IngestKeyframe(_keyframe(i)), 10.0).duplicate
+            assert not engine.call(IngestKeyframe(wall_keyframe(i, 0.3)), 10.0).duplicate
 
         def broken_step():
             raise torch.AcceleratorError(ILLEGAL_ACCESS)
@@ -89,17 +71,17 @@ def test_a_device_fault_in_training_stops_the_engine_and_the_log_keeps_every_ack
     finally:
         engine.stop(5.0)
     assert not list((tmp_path / "checkpoints").glob("*")), "no checkpoint from a broken device"
-    again = _mapper()
+    again = tiny_mapper()
     assert MappingEngine(again, EngineConfig(), data_dir=tmp_path).recover() == 3
     assert again.keyframe_ids() == [0, 1, 2]
 
 
 def test_a_device_fault_in_a_query_fails_it_and_stops_the_engine(monkeypatch) -> None:
-    mapper = _mapper()
+    mapper = tiny_mapper()
     engine = MappingEngine(mapper, EngineConfig(mode="lockstep"), iterations_per_frame=1)
     engine.start()
     try:
-        engine.call(IngestKeyframe(_keyframe(0)), 10.0)
+        engine.call(IngestKeyframe(wall_keyframe(0, 0.3)), 10.0)
 
         def broken_sdf(*_, **__):
             raise RuntimeError("CUDA error: device-side assert triggered")

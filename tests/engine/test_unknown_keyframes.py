@@ -8,32 +8,12 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from tiny_map import tiny_mapper, wall_keyframe
 
 from ngm_service.core.errors import UnknownKeyframe
-from ngm_service.core.types import GraphUpdate, Intrinsics, Keyframe
+from ngm_service.core.types import GraphUpdate
 from ngm_service.engine import ApplyGraphUpdate, GetStatus, IngestKeyframe, MappingEngine
 from ngm_service.engine.config import EngineConfig
-from ngm_service.engine.mapper import Mapper
-from ngm_service.map.config import EncodingConfig, MapConfig
-from ngm_service.queries.config import QueryConfig
-from ngm_service.training.config import TrainingConfig
-
-K = Intrinsics(16.0, 16.0, 15.5, 11.5, 32, 24)
-
-
-def _kf(kid: int) -> Keyframe:
-    T = np.eye(4)
-    T[0, 3] = 0.5 * kid
-    rgb = np.full((24, 32, 3), 120, np.uint8)
-    return Keyframe(kid, float(kid), rgb, np.full((24, 32), 1.5, np.float32), K, T)
-
-
-def _mapper() -> Mapper:
-    return Mapper(
-        MapConfig(encoding=EncodingConfig(levels=4, log2_table_size=8, compile="off")),
-        TrainingConfig(fields_per_step=2, rays_per_field=16),
-        QueryConfig(mesh_min_iterations=0),
-    )
 
 
 def _wal_bytes(data_dir: Path) -> bytes:
@@ -42,13 +22,13 @@ def _wal_bytes(data_dir: Path) -> bytes:
 
 @pytest.mark.parametrize("ack", ["applied", "accepted"])
 def test_queued_keyframes_are_known_unknown_ones_refused(tmp_path: Path, ack: str) -> None:
-    mapper = _mapper()
+    mapper = tiny_mapper()
     engine = MappingEngine(mapper, EngineConfig(ack=ack), data_dir=tmp_path)
     engine.start()
     try:
-        engine.call(IngestKeyframe(_kf(0)), 30.0)
+        engine.call(IngestKeyframe(wall_keyframe(0)), 30.0)
         with engine._worker.map_lock.write():  # the worker cannot apply anything meanwhile
-            queued = engine.submit(IngestKeyframe(_kf(1)))
+            queued = engine.submit(IngestKeyframe(wall_keyframe(1)))
             moved = np.eye(4)
             moved[1, 3] = 0.2
             upd = engine.submit(ApplyGraphUpdate(GraphUpdate(3, {0: moved, 1: moved})))
@@ -72,11 +52,11 @@ def test_queued_keyframes_are_known_unknown_ones_refused(tmp_path: Path, ack: st
 
 
 def test_recovered_keyframes_are_known(tmp_path: Path) -> None:
-    engine = MappingEngine(_mapper(), EngineConfig(ack="applied"), data_dir=tmp_path)
+    engine = MappingEngine(tiny_mapper(), EngineConfig(ack="applied"), data_dir=tmp_path)
     engine.start()
-    engine.call(IngestKeyframe(_kf(5)), 30.0)
+    engine.call(IngestKeyframe(wall_keyframe(5)), 30.0)
     engine.stop(10.0)  # checkpoint: keyframe 5 is in it, not in the log tail
-    again = MappingEngine(_mapper(), EngineConfig(ack="applied"), data_dir=tmp_path)
+    again = MappingEngine(tiny_mapper(), EngineConfig(ack="applied"), data_dir=tmp_path)
     assert again.recover() == 0
     again.start()
     try:

@@ -6,8 +6,10 @@ import numpy as np
 import pytest
 import torch
 
+from ngm_service.core.types import Intrinsics, Keyframe
 from ngm_service.map.config import EncodingConfig, MapConfig
 from ngm_service.map.field_bank import FieldBank
+from ngm_service.training.bench_step import ArraySource
 from ngm_service.training.config import TrainingConfig
 from ngm_service.training.trainer import Trainer
 
@@ -64,50 +66,16 @@ def test_compiled_forward_matches_eager_on_cuda() -> None:
     torch.testing.assert_close(out, eager.forward(ids, p_W), atol=1e-4, rtol=1e-4)
 
 
-class _Source:
+def _Source() -> ArraySource:
     """Two analytic keyframes of a wall at z = 3 m (same data on every device)."""
-
-    image_hw = (24, 32)
-
-    def __init__(self) -> None:
-        self._T = torch.eye(4).repeat(2, 1, 1)
-        self._T[1, 0, 3] = 0.5
-        self._intr = torch.tensor([[16.0, 16.0, 15.5, 11.5]] * 2)
-        self._depth = torch.full((2, 24, 32), 3.0)
-        g = torch.Generator().manual_seed(0)
-        self._rgb = torch.randint(0, 256, (2, 24, 32, 3), generator=g, dtype=torch.uint8)
-        self.version = 0
-        self.depth_unit_m = 0.0  # float metres
-
-    def rows(self, slots):
-        return slots
-
-    def image_tables(self):
-        return self._rgb, self._depth
-
-    def row_generations(self):
-        return {0: 0, 1: 0}
-
-    def __len__(self) -> int:
-        return 2
-
-    def slots(self):
-        return torch.arange(2)
-
-    def slot_ids(self, slots):
-        return slots
-
-    def poses_W_C(self, slots):
-        return self._T[slots]
-
-    def intrinsics(self, slots):
-        return self._intr[slots]
-
-    def depth_at(self, slots, v, u):
-        return self._depth[slots, v, u]
-
-    def rgb_at(self, slots, v, u):
-        return self._rgb[slots, v, u].float() / 255.0
+    K = Intrinsics(16.0, 16.0, 15.5, 11.5, 32, 24)
+    rgb = np.random.default_rng(0).integers(0, 256, (2, 24, 32, 3), dtype=np.uint8)
+    frames = []
+    for i in range(2):
+        T = np.eye(4)
+        T[0, 3] = 0.5 * i
+        frames.append(Keyframe(i, float(i), rgb[i], np.full((24, 32), 3.0, np.float32), K, T))
+    return ArraySource(frames)
 
 
 def test_training_step_parity() -> None:
