@@ -16,6 +16,7 @@ from ngm_service.queries import mesh_blocks as mb
 from ngm_service.queries.blend import blend
 from ngm_service.queries.config import QueryConfig
 from ngm_service.queries.mesh_prior import prior_gradient
+from ngm_service.queries.sdf import color_uint8
 
 
 @dataclass
@@ -89,8 +90,7 @@ def finish_blocks(
     p_W = torch.from_numpy(np.concatenate([b.verts_idx for b in parts]) * grid.voxel_m).float()
     p_W = upload(p_W, torch.device(bank.device))  # once for the colour, gradient and seen mask
     full = blend(bank, index, p_W, cfg, with_color=True, coherent=True)
-    # as sdf.to_uint8, kept on the device: whole numbers 0..255 are exact in float32
-    cols = [(full.rgb.clamp(0.0, 1.0) * 255.0 + 0.5).to(torch.uint8).float()]
+    cols = [color_uint8(full.rgb).float()]  # whole numbers 0..255: exact in float32
     if prior_first:
         cols.append(newton_offsets(bank, index, cfg, p_W, full, grid.voxel_m))
     if seen_fn is not None:

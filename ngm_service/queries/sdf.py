@@ -75,14 +75,14 @@ def _chunk_answer(
     with_color: bool,
     mode: str | None,
 ) -> tuple[torch.Tensor, str | None]:
-    """``[n, 2 (+3) (+3)]`` SDF (metres), observed, colour (0..255.5, truncated to uint8 on
-    the host) and gradient (metres per metre) of a chunk, and the gradient mode for the next
+    """``[n, 2 (+3) (+3)]`` SDF (metres), observed, colour (:func:`color_uint8` as floats)
+    and gradient (metres per metre) of a chunk, and the gradient mode for the next
     chunk (``auto`` turns into ``fd`` where autograd fails)."""
     tau = float(bank.truncation_m)
     out = blend(bank, index, chunk, cfg, with_color=with_color)
     cols = [out.s[:, None] * tau, out.observed[:, None].to(out.s.dtype)]
     if with_color and out.rgb is not None:
-        cols.append(out.rgb.clamp(0.0, 1.0) * 255.0 + 0.5)
+        cols.append(color_uint8(out.rgb).to(out.s.dtype))  # whole numbers: exact in float
     if mode is not None:
         grad = None if mode == "fd" else _try_autograd(bank, index, chunk, cfg, mode)
         if grad is None:
@@ -115,9 +115,14 @@ def _try_autograd(
     return grad
 
 
+def color_uint8(rgb: torch.Tensor) -> torch.Tensor:
+    """Raw colour in [0, 1] (clamped) to uint8, rounded, on its own device."""
+    return (rgb.clamp(0.0, 1.0) * 255.0 + 0.5).to(torch.uint8)
+
+
 def to_uint8(rgb: torch.Tensor) -> np.ndarray:
-    """Raw colour in [0, 1] (clamped) to uint8, on the host (one read)."""
-    return read_back((rgb.clamp(0.0, 1.0) * 255.0 + 0.5).to(torch.uint8))
+    """:func:`color_uint8` on the host (one read)."""
+    return read_back(color_uint8(rgb))
 
 
 def sdf_gradient(bank: Any, index: FieldIndex, p_W: torch.Tensor, cfg: QueryConfig) -> torch.Tensor:
