@@ -41,9 +41,6 @@ class KeyframeTables:
     image_hw: tuple[int, int]
     depth_unit_m: float
 
-    def __len__(self) -> int:
-        return self.T_W_K.shape[0]
-
     def _flat(self, k: Tensor, v: Tensor, u: Tensor) -> Tensor:
         H, W = self.image_hw
         return (self.rows[k] * H + v) * W + u
@@ -109,7 +106,7 @@ class KeyframeMirror:
         if (
             self._images is None
             or self._images[0].shape != rgb.shape
-            or id(source) != (self._source_id)
+            or (id(source) != self._source_id)
         ):
             self._images = (
                 torch.empty_like(rgb, device=self.device),

@@ -72,13 +72,14 @@ class MaskedAdam:
         # The fused kernel takes one tensor per field and parameter (B x 5 views, each with its
         # step count): cheap on the CPU, but on a card those views cost more host time than
         # the few batched ops of the reference arithmetic over all rows at once.
-        if self._fused and field_ids.device.type == "cpu":
+        fused = self._fused and field_ids.device.type == "cpu"
+        if fused:
             try:
                 self._fused_update(named, steps.clamp_min(1))
             except (AttributeError, RuntimeError, TypeError):  # no fused kernel for this device
-                self._fused = False
+                self._fused = fused = False
                 named = self._gather(bank, field_ids, leaves)  # bank rows are untouched
-        if not self._fused or field_ids.device.type != "cpu":
+        if not fused:
             self._update(named, steps.clamp_min(1))
         for name, p, _, m, v in named:
             new = (p, m, v)

@@ -68,7 +68,7 @@ class Trainer:
         self.steps = 0
         self.last_batch: RayBatch | None = None
         self._keyframes = KeyframeMirror(self.device)
-        self._sets: tuple | None = None  # _field_sets cache: (key, value)
+        self._sets: tuple | None = None  # _field_sets cache: (bank key, observed ids, value)
         enc = bank.cfg.encoding
         self._losses = compiled_loss_vector(
             loss_constants(cfg, bank.truncation_m, map_cfg.geometry_factor),
@@ -131,10 +131,10 @@ class Trainer:
     def _field_sets(self, observed_ids: Tensor | None) -> tuple[int, Tensor | None, int]:
         """``(live fields, observed mask [C] on the device, live observed fields)``, worked
         out on the host once per change of the bank or of the observed set."""
-        key = (self.bank.version, self.bank.capacity, observed_ids)
+        bank_key = (self.bank.version, self.bank.capacity)
         cached = self._sets
-        if cached is not None and cached[0][:2] == key[:2] and cached[0][2] is observed_ids:
-            return cached[1]
+        if cached is not None and cached[0] == bank_key and cached[1] is observed_ids:
+            return cached[2]
         alive = self.bank.alive
         observed, n_observed = None, 0
         if observed_ids is not None and observed_ids.numel():
@@ -143,7 +143,7 @@ class Trainer:
             observed &= alive
             n_observed = int(observed.sum())
         value = (int(alive.sum()), observed, n_observed)
-        self._sets = (key, value)
+        self._sets = (bank_key, observed_ids, value)
         return value
 
     def step(
