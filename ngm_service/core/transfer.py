@@ -10,6 +10,15 @@ import numpy as np
 import torch
 
 
+def on(t: torch.Tensor, device: torch.device, dtype: torch.dtype | None = None) -> torch.Tensor:
+    """``t`` on ``device`` (and as ``dtype``), with no call at all where it is so already:
+    the hot paths use it for constants and inputs that normally live there, so that a
+    ``.to()`` there always means a real (synchronous) copy (``core.host_sync`` counts it)."""
+    if dtype is not None and t.dtype != dtype:
+        t = t.to(dtype)
+    return t if t.device == device else t.to(device)
+
+
 def upload(p: torch.Tensor, device: torch.device) -> torch.Tensor:
     """``p`` as float32 on ``device``; from the host to a GPU by one asynchronous copy.
 

@@ -174,11 +174,6 @@ class Encoding(ABC):
         for name, value in self._constants().items():
             setattr(self, name, value.to(device))
 
-    @staticmethod
-    def _on(t: Tensor, device: torch.device) -> Tensor:
-        """``t`` on ``device``; no call at all when it is there already (the usual case)."""
-        return t if t.device == device else t.to(device)
-
     def _encode(self, gather, keep: bool, table: Tensor, u: Tensor, shift: Tensor, *base: Tensor):
         """Index maths then gather: ``(idx, w, feats)`` with ``keep``, else ``feats``."""
         idx, w = self.index_maths(u, shift, base[0] if base else None)

@@ -12,6 +12,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from ngm_service.core.transfer import on
 from ngm_service.map.config import EncodingConfig
 from ngm_service.map.encoding import Encoding
 
@@ -57,14 +58,14 @@ class HashGridEncoding(Encoding):
     ) -> tuple[list[Tensor], list[Tensor]]:
         B = u.shape[0]
         dev = u.device
-        res = self._on(self._res, dev)[None, :, None, None]  # [1, L, 1, 1]
+        res = on(self._res, dev)[None, :, None, None]  # [1, L, 1, 1]
         x = u.transpose(1, 2)[:, None] * res + self._shift_per_point(shift)  # [B, L, 3, N]
         x0 = torch.floor(x)
         frac = x - x0
         cell = x0.to(torch.int32)
         mask = self.table_size - 1
-        dense = self._on(self._dense_t, dev)[None, :, None]  # [1, L, 1]
-        side = self._on(self._side, dev)[None, :, None]
+        dense = on(self._dense_t, dev)[None, :, None]  # [1, L, 1]
+        side = on(self._side, dev)[None, :, None]
         off = self._level_offsets(B, dev, base)  # [B, L, 1 or N]
         idx_c, w_c = [], []
         for corner in range(8):

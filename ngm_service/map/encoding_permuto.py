@@ -15,6 +15,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from ngm_service.core.transfer import on
 from ngm_service.map.config import EncodingConfig
 from ngm_service.map.encoding import Encoding
 
@@ -55,7 +56,7 @@ class PermutohedralEncoding(Encoding):
         self, u: Tensor, shift: Tensor, base: Tensor | None = None
     ) -> tuple[list[Tensor], list[Tensor]]:
         B = u.shape[0]
-        sf = self._on(self._sf, u.device)
+        sf = on(self._sf, u.device)
         u_t = u.transpose(1, 2)  # [B, 3, N]
         sh = self._shift_per_point(shift)  # [B, L, 3, 1 or N]
         c = [(u_t[:, None, i, :] + sh[:, :, i]) * sf[None, :, i, None] for i in range(3)]

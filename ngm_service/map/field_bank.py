@@ -58,6 +58,7 @@ class FieldBank:
         self.hidden_dim = cfg.hidden_dim
         self._gen = torch.Generator().manual_seed(seed)
         self.version = 0
+        self._alive_count: tuple[int, int] | None = None  # (version, count)
         self._next_serial = 0
         self.capacity = 0
         self.alive = torch.zeros(0, dtype=torch.bool, device=self.device)
@@ -131,6 +132,13 @@ class FieldBank:
     def alive_ids(self) -> Tensor:
         """``[n]`` long ids of the live fields (ascending)."""
         return torch.nonzero(self.alive, as_tuple=True)[0]
+
+    def alive_count(self) -> int:
+        """Number of live fields, read from the device once per :attr:`version` (the hot
+        paths size their shapes by it without a host round trip per call)."""
+        if self._alive_count is None or self._alive_count[0] != self.version:
+            self._alive_count = (self.version, int(self.alive.sum()))
+        return self._alive_count[1]
 
     def centers_W(self) -> Tensor:
         """``[C, 3]`` field centres in world (rows of free slots are meaningless)."""
@@ -305,6 +313,7 @@ class FieldBank:
         dev = self.device
         self.capacity = int(d["capacity"])
         self.version = int(d["version"])
+        self._alive_count = None  # a stored version may repeat the current one
         self._next_serial = int(d["next_serial"])
         for name in ("alive", "T_W_F", "parent", "iterations", "serial", "shift"):
             setattr(self, name, d[name].to(dev).clone())

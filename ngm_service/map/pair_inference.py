@@ -13,13 +13,14 @@ that the compiled index maths sees two shapes however many points a query has.
 
 from __future__ import annotations
 
-import weakref
 from collections.abc import Iterator
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
 from torch import Tensor
+
+from ngm_service.core.transfer import on
 
 if TYPE_CHECKING:
     from ngm_service.map.field_bank import FieldBank
@@ -29,7 +30,6 @@ PAIR_BUCKETS = (2048, 65536)
 _MLP_ROW_LENGTHS = (16, 64, 256, 1024, 4096)
 _MLP_ROW_OVERHEAD = 32  # points' worth of per-row cost (weight gather, bmm setup)
 _INT32_LIMIT = 2**31
-_ALIVE: weakref.WeakKeyDictionary[Any, tuple[int, int]] = weakref.WeakKeyDictionary()
 _SMALL_CALLS_PER_LARGE = 16  # small-bucket calls that cost as much as one large one
 
 
@@ -83,23 +83,6 @@ def mlp_rows(field_sorted: np.ndarray, n_fields: int | None = None):
     capacity = int(f.max()) + 1 if len(f) else 1
     slot, row_field = row_layout(f, n, max_rows(len(f), bound, n), capacity)
     return slot.numpy(), row_field.numpy(), n
-
-
-def alive_count(bank: FieldBank) -> int:
-    """Live fields of the bank, read once per ``bank.version``: the host-side bound of the
-    distinct fields of a pair list."""
-    version = int(bank.version)
-    cached = _ALIVE.get(bank)
-    if cached is None or cached[0] != version:
-        cached = (version, int(bank.alive.sum()))
-        _ALIVE[bank] = cached
-    return cached[1]
-
-
-def _on(bank: FieldBank, t: Tensor, dtype: torch.dtype) -> Tensor:
-    """``t`` on the bank's device with ``dtype``, moved only when elsewhere."""
-    t = t if t.dtype == dtype else t.to(dtype)
-    return t if t.device == bank.device else t.to(bank.device)
 
 
 def _tables_and_base(bank: FieldBank, field: Tensor) -> tuple[Tensor, Tensor]:
@@ -194,11 +177,11 @@ def pair_outputs(
     """
     if field.shape[0] == 0:
         return p_W.new_zeros((0, 4)), p_W.new_zeros(0)
-    field, p_W = _on(bank, field, torch.long), _on(bank, p_W, torch.float32)
+    field, p_W = on(field, bank.device, torch.long), on(p_W, bank.device, torch.float32)
     order = torch.argsort(field, stable=True)
     field_s = field[order]
     feat = encode_pairs(bank, field_s, p_W[order], allow_new)
-    raw = mlp_pairs(bank, field_s, feat, alive_count(bank))
+    raw = mlp_pairs(bank, field_s, feat, bank.alive_count())
     out = raw.new_empty(raw.shape).index_copy(0, order, raw)
     if bank.prior is None:
         return out, out.new_ones(out.shape[0])
@@ -233,8 +216,8 @@ def prior_coverage(bank: FieldBank, field: Tensor, p_W: Tensor) -> Tensor:
     """``[P]`` coverage of field ``field[i]``'s prior at ``p_W[i]`` (ones without prior)."""
     if getattr(bank, "prior", None) is None or field.shape[0] == 0:
         return p_W.new_ones(field.shape[0])
-    field = _on(bank, field, torch.long)
-    u = unit_cube_pairs(bank, field, _on(bank, p_W, torch.float32))
+    field = on(field, bank.device, torch.long)
+    u = unit_cube_pairs(bank, field, on(p_W, bank.device, torch.float32))
     return bank.prior.sample(field, u)[2]
 
 
@@ -265,6 +248,6 @@ def prior_pairs(bank: FieldBank, field: Tensor, p_W: Tensor) -> Tensor:
     """``[P, 4]`` prior alone ``(r, g, b, s)`` of field ``field[i]`` at ``p_W[i]``."""
     if field.shape[0] == 0:
         return p_W.new_zeros((0, 4))
-    field = _on(bank, field, torch.long)
-    s, rgb, _cov = bank.prior.sample(field, unit_cube_pairs(bank, field, _on(bank, p_W, p_W.dtype)))
+    field = on(field, bank.device, torch.long)
+    s, rgb, _cov = bank.prior.sample(field, unit_cube_pairs(bank, field, on(p_W, bank.device)))
     return torch.cat([rgb, s[:, None]], dim=1)

@@ -142,7 +142,7 @@ class Trainer:
             observed[observed_ids.to(alive.device)] = True
             observed &= alive
             n_observed = int(observed.sum())
-        value = (int(alive.sum()), observed, n_observed)
+        value = (self.bank.alive_count(), observed, n_observed)
         self._sets = (bank_key, observed_ids, value)
         return value
 
