@@ -158,8 +158,8 @@ class LaneService:
         except NotReady:
             self._has_data = False
             return False
-        except Exception as exc:  # a failing step must not kill the worker (unless the device
-            if not self.faults.check(exc):  # failed: then nothing can run any more)
+        except Exception as exc:  # a failing step must not kill the worker...
+            if not self.faults.check(exc):  # ...unless the device failed (the latch stops it)
                 logger.exception("training step failed")
             self._fail_lockstep()
             return False
