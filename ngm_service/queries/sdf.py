@@ -84,12 +84,7 @@ def _chunk_answer(
     if with_color and out.rgb is not None:
         cols.append(color_uint8(out.rgb).to(out.s.dtype))  # whole numbers: exact in float
     if mode is not None:
-        grad = None if mode == "fd" else _try_autograd(bank, index, chunk, cfg, mode)
-        if grad is None:
-            mode = "fd"
-            if cfg.gradient_mode == "auto":
-                _NO_POSITION_GRAD[bank] = True
-            grad = _gradient_fd(bank, index, chunk, cfg)
+        grad, mode = _gradient(bank, index, chunk, cfg, mode)
         cols.append(grad * tau)
     return torch.cat(cols, dim=1), mode
 
@@ -98,6 +93,19 @@ def _gradient_mode(bank: Any, cfg: QueryConfig) -> str:
     if cfg.gradient_mode == "auto" and _NO_POSITION_GRAD.get(bank, False):
         return "fd"
     return cfg.gradient_mode
+
+
+def _gradient(
+    bank: Any, index: FieldIndex, p_W: torch.Tensor, cfg: QueryConfig, mode: str
+) -> tuple[torch.Tensor, str]:
+    """``[n, 3]`` ds/dp by ``mode`` and the mode for what follows: ``fd`` from then on where
+    autograd failed in ``auto`` mode (remembered for the bank)."""
+    grad = None if mode == "fd" else _try_autograd(bank, index, p_W, cfg, mode)
+    if grad is not None:
+        return grad, mode
+    if cfg.gradient_mode == "auto":
+        _NO_POSITION_GRAD[bank] = True
+    return _gradient_fd(bank, index, p_W, cfg), "fd"
 
 
 def _try_autograd(
@@ -140,21 +148,15 @@ def sdf_gradient(bank: Any, index: FieldIndex, p_W: torch.Tensor, cfg: QueryConf
 
     Returns:
         [n, 3] ds/dp, per metre, on the bank's device.
+
+    Raises:
+        RuntimeError: ``gradient_mode`` is ``autograd`` and the bank is not differentiable in
+            positions (as :func:`query_sdf`).
     """
     p_W = upload(p_W.reshape(-1, 3), torch.device(bank.device))
-    mode = cfg.gradient_mode
-    if mode == "auto" and _NO_POSITION_GRAD.get(bank, False):
-        mode = "fd"
-    if mode == "fd":
-        return _gradient_fd(bank, index, p_W, cfg)
-    try:
-        grad = _gradient_autograd(bank, index, p_W, cfg)
-    except (RuntimeError, TypeError):
-        if mode == "autograd":
-            raise
-        grad = None
-    if mode == "auto" and (grad is None or (p_W.shape[0] and not bool(grad.abs().sum() > 0))):
-        _NO_POSITION_GRAD[bank] = True
+    grad, mode = _gradient(bank, index, p_W, cfg, _gradient_mode(bank, cfg))
+    if mode == "auto" and p_W.shape[0] and not bool(grad.abs().sum() > 0):
+        _NO_POSITION_GRAD[bank] = True  # not differentiable in positions after all
         return _gradient_fd(bank, index, p_W, cfg)
     return grad
 

@@ -8,9 +8,10 @@ import torch
 from qstandin import AnalyticBank, grid_centers
 
 from ngm_service.map.neighbours import FieldIndex
+from ngm_service.queries import sdf
 from ngm_service.queries.blend import SKIP_WEIGHT
 from ngm_service.queries.config import QueryConfig
-from ngm_service.queries.sdf import query_sdf
+from ngm_service.queries.sdf import query_sdf, sdf_gradient
 
 CFG = QueryConfig()
 
@@ -127,6 +128,43 @@ def test_gradient_is_the_surface_normal(mode):
     g = res.grad / np.linalg.norm(res.grad, axis=1, keepdims=True)
     assert np.median((g * n).sum(1)) > 0.999
     np.testing.assert_allclose(np.linalg.norm(res.grad, axis=1), 1.0, atol=0.02)
+
+
+class HostOnlyBank(AnalyticBank):
+    """Evaluates its fields off torch, as a host kernel would: no gradient in positions."""
+
+    def forward(self, field_ids, p_W, params=None):
+        return super().forward(field_ids, torch.from_numpy(p_W.numpy()))
+
+
+def _sphere_normals(n: int = 200):
+    rng = np.random.default_rng(4)
+    normal = rng.normal(size=(n, 3))
+    normal /= np.linalg.norm(normal, axis=1, keepdims=True)
+    p = np.array([0.1, 0, 0]) + normal * (0.7 + rng.uniform(-0.05, 0.05, (n, 1)))
+    return p.astype(np.float32), normal
+
+
+@pytest.mark.parametrize("entry", ["query_sdf", "sdf_gradient"])
+def test_auto_gradient_falls_back_to_differences_where_autograd_cannot(entry):
+    """``auto``: a bank not differentiable in positions gets central differences (and keeps
+    them); ``autograd`` asked of such a bank is an error, by either entry point."""
+    centers = grid_centers((-1, -1, -1), (1, 1, 1), 1.0)
+    p, normal = _sphere_normals()
+
+    def gradient(bank, mode: str) -> np.ndarray:
+        cfg = CFG.model_copy(update={"gradient_mode": mode, "gradient_eps_m": 0.002})
+        if entry == "query_sdf":
+            return query_sdf(bank, FieldIndex(bank), p, cfg, with_grad=True).grad
+        return sdf_gradient(bank, FieldIndex(bank), torch.from_numpy(p), cfg).numpy()
+
+    bank = HostOnlyBank(centers, sphere=((0.1, 0.0, 0.0), 0.7))
+    g = gradient(bank, "auto")
+    g = g / np.linalg.norm(g, axis=1, keepdims=True)
+    assert np.median((g * normal).sum(1)) > 0.999
+    assert sdf._NO_POSITION_GRAD.get(bank, False)
+    with pytest.raises(RuntimeError, match="requires grad"):
+        gradient(HostOnlyBank(centers, sphere=((0.1, 0.0, 0.0), 0.7)), "autograd")
 
 
 def test_index_rebuilds_only_when_version_changes(analytic_bank):
