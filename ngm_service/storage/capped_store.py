@@ -19,6 +19,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from ngm_service.core.depth_quanta import metres_from_quanta
 from ngm_service.core.errors import InvalidInput
 from ngm_service.storage.config import StorageConfig
 from ngm_service.storage.keyframes import DEPTH_UNIT_M, KeyframeStore, StoreStats, _pad
@@ -215,7 +216,7 @@ class CappedKeyframeStore(KeyframeStore):
     def depth_at(self, slots: Tensor, v: Tensor, u: Tensor) -> Tensor:
         """``[M]`` float32 depth in metres at integer pixels of any live slot (0 = missing)."""
         q = self._gather(self._depth.view(-1), "depth", slots, v, u)
-        return q.to(torch.int32).bitwise_and(0xFFFF).float() * self.depth_unit_m
+        return metres_from_quanta(q, self.depth_unit_m)
 
     def rgb_at(self, slots: Tensor, v: Tensor, u: Tensor) -> Tensor:
         """``[M, 3]`` float32 colour in [0, 1] at integer pixels of any live slot."""

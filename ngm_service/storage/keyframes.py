@@ -15,6 +15,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from ngm_service.core.depth_quanta import metres_from_quanta
 from ngm_service.core.errors import InvalidInput, UnknownKeyframe
 from ngm_service.core.growth import grown
 from ngm_service.core.types import Keyframe
@@ -288,7 +289,7 @@ class KeyframeStore:
     def depth_at(self, slots: Tensor, v: Tensor, u: Tensor) -> Tensor:
         """``[M]`` float32 depth in metres at integer pixels (0 = missing)."""
         q = self._depth.view(-1).index_select(0, self._flat(slots, v, u))
-        return q.to(torch.int32).bitwise_and(0xFFFF).float() * self.depth_unit_m
+        return metres_from_quanta(q, self.depth_unit_m)
 
     def rgb_at(self, slots: Tensor, v: Tensor, u: Tensor) -> Tensor:
         """``[M, 3]`` float32 colour in [0, 1] at integer pixels."""

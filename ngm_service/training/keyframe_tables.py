@@ -16,6 +16,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
+from ngm_service.core.depth_quanta import metres_from_quanta
 from ngm_service.core.protocols import KeyframeSource
 
 
@@ -50,7 +51,7 @@ class KeyframeTables:
         ``(lo, hi]`` or missing. All arguments are long tensors on the tables' device."""
         d = self.depth.index_select(0, self._flat(k, v, u))
         if self.depth_unit_m:
-            d = d.to(torch.int32).bitwise_and(0xFFFF).float() * self.depth_unit_m
+            d = metres_from_quanta(d, self.depth_unit_m)
         return torch.where((d > lo) & (d <= hi), d, torch.zeros_like(d))
 
     def rgb_at(self, k: Tensor, v: Tensor, u: Tensor) -> Tensor:
