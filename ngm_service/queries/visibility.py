@@ -102,8 +102,6 @@ def _seen_by(
     uu = u.clamp(0, W - 1).long().reshape(-1)
     vv = v.clamp(0, H - 1).long().reshape(-1)
     kk = rows[:, None].expand(z.shape).reshape(-1)
-    d = depth_at(kk, vv, uu)
-    if d.device != z.device:  # a lookup on the host (the keyframe store): copied over
-        d = upload(d, z.device)
-    d = d.reshape(z.shape)
+    # a lookup answering on the host (the keyframe store) is copied over without blocking
+    d = upload(depth_at(kk, vv, uu), z.device).reshape(z.shape)
     return (inside & (d > 0) & (z <= d + margin_m)).any(0)
