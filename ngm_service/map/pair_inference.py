@@ -16,7 +16,6 @@ from __future__ import annotations
 from collections.abc import Iterator
 from typing import TYPE_CHECKING
 
-import numpy as np
 import torch
 from torch import Tensor
 
@@ -71,18 +70,19 @@ def row_length(n_pairs: int, n_fields: int, lengths: tuple[int, ...], overhead: 
     return min(lengths, key=lambda n: max_rows(n_pairs, n_fields, n) * (n + overhead))
 
 
-def mlp_rows(field_sorted: np.ndarray, n_fields: int | None = None):
-    """:func:`row_layout` of ``_MLP_ROW_LENGTHS`` rows for a host array (tests and docs).
+def mlp_layout(field_sorted: Tensor, n_fields: int, capacity: int) -> tuple[Tensor, Tensor, int]:
+    """Rows of the per-field MLPs for a field-sorted pair list of at most ``n_fields``
+    distinct fields below ``capacity``: :func:`row_layout` at the ``_MLP_ROW_LENGTHS`` length
+    of least worst-case cost.
 
     Returns:
-        ``(slot [P], row_field [R], n)`` as numpy arrays and the row length.
+        ``(slot [P], row_field [R], n)``: each pair's position ``row * n + col``, each row's
+        field, and the row length.
     """
-    f = torch.from_numpy(np.asarray(field_sorted, np.int64))
-    bound = len(f) if n_fields is None else n_fields
-    n = row_length(len(f), bound, _MLP_ROW_LENGTHS, _MLP_ROW_OVERHEAD)
-    capacity = int(f.max()) + 1 if len(f) else 1
-    slot, row_field = row_layout(f, n, max_rows(len(f), bound, n), capacity)
-    return slot.numpy(), row_field.numpy(), n
+    P = field_sorted.shape[0]
+    n = row_length(P, n_fields, _MLP_ROW_LENGTHS, _MLP_ROW_OVERHEAD)
+    slot, row_field = row_layout(field_sorted, n, max_rows(P, n_fields, n), capacity)
+    return slot, row_field, n
 
 
 def _tables_and_base(bank: FieldBank, field: Tensor) -> tuple[Tensor, Tensor]:
@@ -155,10 +155,8 @@ def encode_pairs(bank: FieldBank, field: Tensor, p_W: Tensor, allow_new: bool) -
 def mlp_pairs(bank: FieldBank, field_sorted: Tensor, feat: Tensor, n_fields: int) -> Tensor:
     """``[P, 4]`` raw outputs of the per-field MLPs on ``feat [D, P]`` (pairs sorted by field,
     of at most ``n_fields`` distinct fields; rows laid out on the device)."""
-    P, D = field_sorted.shape[0], feat.shape[0]
-    n = row_length(P, n_fields, _MLP_ROW_LENGTHS, _MLP_ROW_OVERHEAD)
-    R = max_rows(P, n_fields, n)
-    slot, row_field = row_layout(field_sorted, n, R, int(bank.capacity))
+    slot, row_field, n = mlp_layout(field_sorted, n_fields, int(bank.capacity))
+    R, D = row_field.shape[0], feat.shape[0]
     x = feat.new_zeros((D, R * n)).index_copy_(1, slot, feat).view(D, R, n).transpose(0, 1)
     p = bank.params
     h = torch.relu(torch.baddbmm(p["b1"][row_field, :, None], p["w1"][row_field], x))

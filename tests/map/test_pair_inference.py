@@ -92,8 +92,8 @@ def test_empty_and_order_preserved() -> None:
 
 
 def test_mlp_rows_cover_every_pair_once() -> None:
-    field = torch.tensor([0, 0, 0, 2, 2, 5] + [7] * 300).numpy()
-    slot, row_field, n = pair_inference.mlp_rows(field)
+    field = torch.tensor([0, 0, 0, 2, 2, 5] + [7] * 300)
+    slot, row_field, n = pair_inference.mlp_layout(field, n_fields=len(field), capacity=8)
     assert len(set(slot.tolist())) == len(field)
     assert (row_field[slot // n] == field).all()
 
