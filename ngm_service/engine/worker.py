@@ -257,9 +257,8 @@ class Worker(LaneService, CommandExecution):
             return True
         try:
             finished = job.step(self.mapper)
-        except Exception as exc:  # the future carries it to the transport
-            cmd.future.set_exception(exc)
-            self.faults.check(exc)
+        except Exception as exc:
+            self._fail(cmd, exc)
             return True
         if finished:
             self.version = self.mapper.map_version

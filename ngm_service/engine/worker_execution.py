@@ -62,13 +62,18 @@ class CommandExecution:
     def _execute_started(self, cmd: Command, run: Callable[[Command], Any]) -> None:
         try:
             result = run(cmd)
-        except Exception as exc:  # the future carries it to the transport
-            cmd.future.set_exception(exc)
-            self.faults.check(exc)
+        except Exception as exc:
+            self._fail(cmd, exc)
             return
         self.version = self.mapper.map_version
         if result is not _DEFERRED:
             cmd.future.set_result(result)
+
+    def _fail(self, cmd: Command, exc: Exception) -> None:
+        """Fail ``cmd`` with ``exc`` (its future carries it to the transport); a device fault
+        also trips the latch that stops the service (``engine.device_fault``)."""
+        cmd.future.set_exception(exc)
+        self.faults.check(exc)
 
     def _run_fast(self, cmd: Command) -> Any:
         if isinstance(cmd, QuerySdf):

@@ -113,10 +113,9 @@ class LaneService:
             self._slow = None
             self.version = self.mapper.map_version
             cmd.future.set_result(done.value)
-        except Exception as exc:  # the future carries it to the transport
+        except Exception as exc:
             self._slow = None
-            cmd.future.set_exception(exc)
-            self.faults.check(exc)
+            self._fail(cmd, exc)
         return True
 
     def _abort_slow(self, exc: Exception) -> None:
