@@ -188,7 +188,8 @@ class Trainer:
         host = torch.cat(
             [losses.detach().double(), batch.field_ids.double(), batch.field_valid.double()]
         ).tolist()
-        values, ids, valid = host[:5], host[5 : 5 + B], host[5 + B :]
+        L = len(LOSS_NAMES)
+        values, ids, valid = host[:L], host[L : L + B], host[L + B :]
         if not any(valid):
             return StepReport(touched_field_ids=(), losses={}, points=0)
         touched = tuple(sorted({int(i) for i, ok in zip(ids, valid, strict=True) if ok}))
