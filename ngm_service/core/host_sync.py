@@ -2,7 +2,7 @@
 
 On CUDA, reading a value back (``.item()``, ``.tolist()``, ``.cpu()``, ``bool(t)``), a shape
 that depends on the data (``nonzero``, ``unique``, boolean-mask indexing) or a copy of host
-data to the device (``torch.tensor(list)``, ``torch.from_numpy``, ``.to(device)``) waits for
+data to the device (``torch.tensor(list, device=...)``, ``.to(device)``) waits for
 every kernel queued before it, so a hot path with many of them runs at the speed of the
 round trips, not of the card. A ``torch.from_numpy`` view of host memory is not a copy and an
 upload with ``non_blocking=True`` (from pinned memory) does not wait, so neither counts.
@@ -16,6 +16,7 @@ hides whether the source lived on the host).
 from __future__ import annotations
 
 import sys
+from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -93,9 +94,7 @@ class HostSyncCounter(TorchFunctionMode):
 
     def report(self) -> str:
         """One line per distinct ``(reason, where)`` with its count (for assertion messages)."""
-        tally: dict[HostSync, int] = {}
-        for e in self.events:
-            tally[e] = tally.get(e, 0) + 1
+        tally = Counter(self.events)
         return "\n".join(f"{n:4d} x {e.reason:28s} {e.where}" for e, n in tally.items())
 
 
