@@ -20,8 +20,9 @@ services:
     restart: on-failure
     volumes:
       - ngm-data:/data
-      # numba's compiled kernels (loaded with pickle): mounted by the service only
-      - ngm-numba-cache:/home/ngm/.cache/numba
+      # compiled kernels (numba's are loaded with pickle): mounted by the service only; a new
+      # volume starts with what `ngm-service warm-up` compiled into the image
+      - ngm-kernel-cache:/home/ngm/.cache/ngm
     ports:
       - "127.0.0.1:7447:7447"
     networks: [ngm-net]
@@ -53,5 +54,5 @@ networks:
 
 volumes:
   ngm-data:
-  ngm-numba-cache:
+  ngm-kernel-cache:
   replay-out:

@@ -1,3 +1,3 @@
-from ngm_service.cli import main
+from ngm_service.cli import entry
 
-raise SystemExit(main())
+entry()

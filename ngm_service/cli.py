@@ -1,4 +1,4 @@
-"""``ngm-service``: serve, demo, status, dump-config, acl, check."""
+"""``ngm-service``: serve, demo, warm-up, status, dump-config, acl, check."""
 
 from __future__ import annotations
 
@@ -51,6 +51,14 @@ def _parser() -> argparse.ArgumentParser:
     demo.add_argument("--out", default="ngm-demo-out", help="output folder")
     demo.add_argument("--frames", type=int, default=None, help="frames of the synthetic loop")
     demo.add_argument("--quick", action="store_true", help="tiny budget (for tests)")
+
+    warm = sub.add_parser(
+        "warm-up",
+        help="compile the kernels of a profile and device into the kept cache (a later serve "
+        "starts at full speed) and say how long it took",
+    )
+    _add_settings_args(warm)
+    warm.add_argument("--json", action="store_true", help="print the report as JSON")
 
     status = sub.add_parser("status", help="print a running service's status as JSON")
     status.add_argument("--connect", required=True, help="Zenoh endpoint, e.g. tcp/127.0.0.1:7447")
@@ -141,6 +149,10 @@ def main(argv: Sequence[str] | None = None) -> int:
             return _check(args)
         if args.command == "acl":
             return _acl(args)
+        if args.command == "warm-up":
+            from ngm_service import kernel_warm_up
+
+            return kernel_warm_up.main(args, _settings(args))
         if args.command == "demo":
             from ngm_service import demo
 
@@ -157,5 +169,28 @@ def main(argv: Sequence[str] | None = None) -> int:
     return 2
 
 
+_LONG_RUNNING = {"serve", "demo"}
+"""Commands that leave torch's background compile threads behind (``core.compiled``)."""
+
+
+def entry(argv: Sequence[str] | None = None) -> None:
+    """The ``ngm-service`` console script: :func:`main`, then exit.
+
+    ``serve`` and ``demo`` end without the interpreter's finalisation: a background compile
+    (torch.compile in a daemon thread) may still run inside torch's C++ code, and a daemon
+    thread that wakes during finalisation is unwound through it, which aborts the process
+    ("terminate called without an active exception", exit 134) after a clean shutdown.
+    Everything is stopped, checkpointed and closed by then; logs and stdio are flushed first.
+    """
+    args = list(sys.argv[1:] if argv is None else argv)
+    code = main(args)
+    command = next((a for a in args if not a.startswith("-")), None)
+    if command in _LONG_RUNNING:
+        from ngm_service.process_setup import exit_now
+
+        exit_now(code)
+    sys.exit(code)
+
+
 if __name__ == "__main__":
-    sys.exit(main())
+    entry()

@@ -52,6 +52,10 @@ class NgmSettings(BaseSettings):
     """Logging level of the service."""
     torch_threads: int | None = Field(None, ge=1)
     """Intra-op threads of torch on CPU (None = torch's default)."""
+    cache_dir: Path | None = None
+    """Where compiled kernels (numba, torch inductor, Triton) are kept across starts, under
+    ``<cache_dir>/kernels`` (None: ``${XDG_CACHE_HOME:-~/.cache}/ngm``; env ``NGM_CACHE_DIR``;
+    ``NUMBA_CACHE_DIR``, ``TORCHINDUCTOR_CACHE_DIR``, ``TRITON_CACHE_DIR`` win where set)."""
     map: MapConfig = MapConfig()
     training: TrainingConfig = TrainingConfig()
     queries: QueryConfig = QueryConfig()

@@ -18,7 +18,13 @@ import zenoh
 
 from ngm_service.app import RunningService, start_service
 from ngm_service.config import NgmSettings, load_settings
+from ngm_service.core.compile_cache import use_kernel_cache
 from ngm_service.transport.session import bound_locators, hermetic_config
+
+# Compiled kernels: the user's kernel cache, fixed here before any test's private NGM_CACHE_DIR
+# (below), so that this process and every `serve` it starts share them as a user's services
+# do. A test of a first start unsets the variables for its service (bench.first_start).
+use_kernel_cache()
 
 
 @pytest.fixture

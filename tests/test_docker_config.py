@@ -1,7 +1,7 @@
 """The Docker files, read as the service reads them (no Docker needed): the images listen on
 every interface, so their default command is refused without authentication; compose says
-``--insecure`` out loud; numba's pickled cache is off the shared ``/data`` volume; the replay
-container does not mount the service's data."""
+``--insecure`` out loud; the kernel cache (numba's is pickled) is off the shared ``/data``
+volume and filled at build time; the replay container does not mount the service's data."""
 
 from __future__ import annotations
 
@@ -60,10 +60,18 @@ def test_image_default_is_refused_without_auth(dockerfile: str, monkeypatch) -> 
 
 
 @pytest.mark.parametrize("dockerfile", DOCKERFILES)
-def test_numba_cache_is_off_the_data_volume(dockerfile: str) -> None:
-    cache = _env(dockerfile)["NUMBA_CACHE_DIR"]
+def test_kernel_cache_is_off_the_data_volume_and_filled_at_build(dockerfile: str) -> None:
+    env = _env(dockerfile)
+    cache = env["NGM_CACHE_DIR"]
     assert not cache.startswith("/data"), cache
     assert cache.startswith("/home/ngm/")
+    assert "NUMBA_CACHE_DIR" not in env, "the kernel cache folder is the service's own"
+    lines = (DOCKER / dockerfile).read_text().splitlines()
+    runs = [i for i, x in enumerate(lines) if x.startswith("RUN ngm-service warm-up")]
+    user = next(i for i, x in enumerate(lines) if x.startswith("USER "))
+    assert runs and runs[0] > user, "warm-up runs at build time, as the service's user"
+    args = _parser().parse_args(lines[runs[0]].split()[2:])
+    assert args.command == "warm-up" and args.device == "cpu"
 
 
 def test_compose_says_insecure_and_keeps_the_data_to_the_service(monkeypatch) -> None:
@@ -73,6 +81,6 @@ def test_compose_says_insecure_and_keeps_the_data_to_the_service(monkeypatch) ->
     assert not _refused(ngm["command"], _env("Dockerfile.cpu"), monkeypatch)
     data_volume = next(v.split(":")[0] for v in ngm["volumes"] if v.endswith(":/data"))
     assert not any(v.split(":")[0] == data_volume for v in replay.get("volumes", []))
-    cache = _env("Dockerfile.cpu")["NUMBA_CACHE_DIR"]
+    cache = _env("Dockerfile.cpu")["NGM_CACHE_DIR"]
     assert any(v.endswith(f":{cache}") for v in ngm["volumes"])
     assert not any(cache in v for v in replay.get("volumes", []))
