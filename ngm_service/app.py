@@ -17,7 +17,7 @@ from pathlib import Path
 from typing import Any
 
 from ngm_service.config import NgmSettings
-from ngm_service.process_setup import setup_logging, tune_allocator
+from ngm_service.process_setup import setup_logging, tune_allocator, use_kernel_cache
 
 logger = logging.getLogger(__name__)
 
@@ -58,7 +58,29 @@ class RunningService:
 def _build_mapper(settings: NgmSettings, device: Any) -> Any:
     from ngm_service.engine.mapper import Mapper
 
-    return Mapper.from_settings(settings, device)
+    return Mapper.from_settings(settings, device, kernels_in_background=True)
+
+
+def warm_up_key(settings: NgmSettings, device: Any) -> str:
+    """Key of the warm-up record (``core.compile_cache``): profile, device, a hash of the
+    settings the compiled kernels depend on (map, training, queries, threads), and whether
+    the kernel caches held anything at the start (``warm``) or not (``cold``)."""
+    from ngm_service.core.compile_cache import kernels_cached
+    from ngm_service.storage.checkpoint import config_hash
+
+    parts = settings.model_dump(mode="json", include={"map", "training", "queries"})
+    parts["torch_threads"] = settings.torch_threads
+    state = "warm" if kernels_cached(settings.cache_dir) else "cold"
+    return f"{settings.profile}/{device}/{config_hash(parts)[:12]}/{state}"
+
+
+def _follow_warm_up(engine: Any, settings: NgmSettings, key: str) -> None:
+    """Give the engine's warm-up the last recorded duration of ``key``, and record this one."""
+    from ngm_service.core.compile_cache import cache_root, last_warm_up_s, record_warm_up
+
+    root = cache_root(settings.cache_dir)
+    engine.warm_up.expected_s = last_warm_up_s(root, key)
+    engine.warm_up.on_done = lambda seconds: record_warm_up(root, key, seconds)
 
 
 def start_service(settings: NgmSettings, *, session: Any = None) -> RunningService:
@@ -76,13 +98,7 @@ def start_service(settings: NgmSettings, *, session: Any = None) -> RunningServi
         InsecureListenError: An embedded router would listen beyond loopback without
             authentication and ``transport.auth.insecure`` is not set (nothing was started).
     """
-    import torch
-
     from ngm_service import __version__
-    from ngm_service.core.device import choose_device
-    from ngm_service.engine import MappingEngine
-    from ngm_service.queries.mesh import mesh_to_bytes
-    from ngm_service.storage.checkpoint import config_hash
     from ngm_service.transport.handlers import ServiceInfo
     from ngm_service.transport.security import refuse_unauthenticated
     from ngm_service.transport.server import NgmServer
@@ -91,32 +107,20 @@ def start_service(settings: NgmSettings, *, session: Any = None) -> RunningServi
     tc = settings.transport
     if session is None and tc.mode == "router":  # before the engine recovers a large log
         refuse_unauthenticated(tc.listen, tc.auth, tc.tls)
-    if settings.torch_threads:
-        torch.set_num_threads(settings.torch_threads)
-    device = choose_device(settings.device)
-    mapper = _build_mapper(settings, device)
-    eng = settings.engine
-    engine = MappingEngine(
-        mapper,
-        eng,
-        iterations_per_frame=settings.training.iterations_per_frame,
-        device=str(device),
-        data_dir=settings.storage.data_dir,
-        mesh_encoder=mesh_to_bytes,
-        config_hash=config_hash(settings.model_dump(mode="json")),
-        storage=settings.storage,
-    )
-    engine.recover()
-    engine.start()
     owns = session is None
+    # The router first: clients connect while torch loads and the log replays (they wait
+    # for the liveliness token, declared once everything below is up)
+    session = open_service_session(tc) if owns else session
     try:
-        session = open_service_session(tc) if session is None else session
+        engine = _start_engine(settings)
     except BaseException:
-        engine.stop()
+        if owns:
+            session.close()
         raise
     locators = (bound_locators(session) if tc.mode == "router" else []) or list(
         tc.listen if tc.mode == "router" else tc.connect
     )
+    eng = settings.engine
     info = ServiceInfo(
         map_id=tc.map_id,
         profile=settings.profile,
@@ -126,9 +130,44 @@ def start_service(settings: NgmSettings, *, session: Any = None) -> RunningServi
         ingest_timeout_s=tc.ingest_timeout_s,
         slow_timeout_s=eng.slow_query_timeout_s,
     )
-    server = NgmServer(session, engine, tc, info)
-    server.start()
+    try:
+        server = NgmServer(session, engine, tc, info)
+        server.start()
+    except BaseException:
+        engine.stop()
+        if owns:
+            session.close()
+        raise
     return RunningService(settings, engine, server, session, locators, owns)
+
+
+def _start_engine(settings: NgmSettings) -> Any:
+    """Device, mapper and engine of ``settings``, its log replayed, running."""
+    import torch
+
+    from ngm_service.core.device import choose_device
+    from ngm_service.engine import MappingEngine
+    from ngm_service.queries.mesh import mesh_to_bytes
+    from ngm_service.storage.checkpoint import config_hash
+
+    if settings.torch_threads:
+        torch.set_num_threads(settings.torch_threads)
+    device = choose_device(settings.device)
+    key = warm_up_key(settings, device)  # before anything compiles: were the caches empty?
+    engine = MappingEngine(
+        _build_mapper(settings, device),
+        settings.engine,
+        iterations_per_frame=settings.training.iterations_per_frame,
+        device=str(device),
+        data_dir=settings.storage.data_dir,
+        mesh_encoder=mesh_to_bytes,
+        config_hash=config_hash(settings.model_dump(mode="json", exclude={"cache_dir"})),
+        storage=settings.storage,
+    )
+    _follow_warm_up(engine, settings, key)
+    engine.recover()
+    engine.start()
+    return engine
 
 
 def apply_serve_args(args: argparse.Namespace, settings: NgmSettings) -> NgmSettings:
@@ -184,6 +223,7 @@ def serve(args: argparse.Namespace, settings: NgmSettings) -> int:
     settings = apply_serve_args(args, settings)
     setup_logging(settings.log_level)
     tune_allocator()
+    use_kernel_cache(settings)
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())

@@ -111,7 +111,7 @@ def _run_map(
 ) -> dict[str, Any]:
     """Serve one map on ``session``, replay ``timeline`` into it, write its meshes (and with
     ``snapshot``, the mesh before the loop closure and the rendered view)."""
-    from ngm_client import NgmClient
+    from ngm_client import NgmClient, warming_note
     from ngm_frontends.replay import replay_timeline
     from ngm_service.app import start_service
 
@@ -119,7 +119,7 @@ def _run_map(
     timings: dict[str, float] = {}
     try:
         ngm = NgmClient.connect(service.endpoint, map_id, timeout_s=600.0)
-        ngm.wait_until_ready(60.0)
+        ngm.wait_until_ready(60.0, on_warming=lambda st: _say(warming_note(st)))
 
         def before_closure(_event: Any) -> None:
             if snapshot:

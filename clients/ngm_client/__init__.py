@@ -6,6 +6,7 @@ Example:
     >>> ngm.wait_until_ready(30)                          # doctest: +SKIP
 """
 
+from ngm_client._ready import warming_note
 from ngm_client.client import DEFAULT_ENDPOINT, NgmClient
 from ngm_client.errors import (
     NgmBusy,
@@ -40,4 +41,5 @@ __all__ = [
     "RenderedView",
     "SdfQueryResult",
     "as_intrinsics",
+    "warming_note",
 ]

@@ -74,7 +74,7 @@ def client_config(
 
     Args:
         endpoints: Router endpoints, e.g. ``["tcp/127.0.0.1:7447"]``.
-        connect_timeout_s: How long ``open`` waits for a router (retrying every 0.1-1 s).
+        connect_timeout_s: How long ``open`` waits for a router (retrying every 0.1-0.25 s).
         extra: More settings, e.g. from ``security_settings``.
 
     Returns:
@@ -88,9 +88,10 @@ def client_config(
         "listen/endpoints": [],
         "connect/endpoints": list(endpoints),
         "connect/timeout_ms": max(1, int(connect_timeout_s * 1000)),
+        # a router that comes up (a service starting) or back is found within 0.25 s
         "connect/retry": {
             "period_init_ms": 100,
-            "period_max_ms": 1000,
+            "period_max_ms": 250,
             "period_increase_factor": 2,
         },
     }

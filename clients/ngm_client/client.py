@@ -1,8 +1,9 @@
 """``NgmClient``: what SLAM front-ends and planners import to talk to an NGM service.
 
 The ingest calls (``add_keyframe``, ``update_graph``, ``send_frame_pose``) and their retry path
-live in ``ngm_client._ingest``, the subscriptions (``subscribe_events``, ``watch_service``) in
-``ngm_client._watch``; this module holds the connection, readiness, queries and admin.
+live in ``ngm_client._ingest``, readiness (``wait_until_ready``, ``wait_until_warm``) in
+``ngm_client._ready``, the subscriptions (``subscribe_events``, ``watch_service``) in
+``ngm_client._watch``; this module holds the connection, status, queries and admin.
 
 Example:
     >>> from ngm_client import NgmClient
@@ -14,7 +15,6 @@ Example:
 
 from __future__ import annotations
 
-import time
 from collections.abc import Sequence
 from typing import Any
 
@@ -24,8 +24,9 @@ import zenoh
 from ngm_client import _transport as zt
 from ngm_client._identity import ServiceIdentity
 from ngm_client._ingest import IngestCalls, RetryPolicy, check_writer_id, default_writer_id
+from ngm_client._ready import ReadinessCalls
 from ngm_client._watch import WatchCalls
-from ngm_client.errors import NgmError, NgmInvalidRequest, NgmUnavailable
+from ngm_client.errors import NgmInvalidRequest
 from ngm_client.results import Mesh, RenderedView, SdfQueryResult, as_intrinsics, build_message
 from ngm_schemas import (
     Ack,
@@ -45,7 +46,7 @@ from ngm_schemas import (
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 
 
-class NgmClient(IngestCalls, WatchCalls):
+class NgmClient(IngestCalls, ReadinessCalls, WatchCalls):
     """A connection to one map of an NGM service. Thread-safe; share one per process.
 
     Args:
@@ -164,42 +165,6 @@ class NgmClient(IngestCalls, WatchCalls):
         self.close()
 
     # ---- readiness and status -------------------------------------------------------------
-
-    def wait_until_ready(self, timeout_s: float = 30.0, poll_s: float = 0.1) -> StatusReply:
-        """Block until the service's liveliness token is up and it answers status as ready.
-
-        Args:
-            timeout_s: Longest wait.
-            poll_s: Delay between two attempts.
-
-        Returns:
-            The first ready status.
-
-        Raises:
-            NgmUnavailable: The service did not become ready in time.
-
-        Example:
-            >>> status = ngm.wait_until_ready(timeout_s=60)   # doctest: +SKIP
-            >>> status.device
-            'cpu'
-        """
-        deadline = time.monotonic() + timeout_s
-        last = "no liveliness token"
-        while True:
-            remaining = deadline - time.monotonic()
-            if remaining <= 0:
-                raise NgmUnavailable(
-                    f"{self.keys.prefix}: not ready after {timeout_s:.3g} s ({last})"
-                )
-            if zt.liveliness_present(self.session, self.keys.alive, min(1.0, remaining)):
-                try:
-                    status = self.status(timeout_s=max(0.1, min(5.0, remaining)))
-                    if status.ready:
-                        return status
-                    last = "service not ready"
-                except NgmError as exc:
-                    last = str(exc)
-            time.sleep(min(poll_s, max(0.0, deadline - time.monotonic())))
 
     def status(self, timeout_s: float | None = None) -> StatusReply:
         """The service's status (keyframes, fields, iterations, device, queues, map version).

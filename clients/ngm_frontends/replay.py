@@ -24,7 +24,8 @@ from typing import Any
 
 import numpy as np
 
-from ngm_client import NgmClient, NgmError
+from ngm_client import NgmClient, NgmError, warming_note
+from ngm_frontends.read_ahead import ReadAhead
 
 logger = logging.getLogger(__name__)
 
@@ -42,6 +43,8 @@ class ReplayStats:
         frames: Frame poses published.
         ack_ms: Round trip of every keyframe acknowledgement, milliseconds.
         wall_s: Duration of the replay.
+        first_ack_unix_s: Wall-clock time (``time.time()``) of the first keyframe
+            acknowledgement (None before it), to time a service's start to its first ack.
     """
 
     keyframes: int = 0
@@ -50,6 +53,7 @@ class ReplayStats:
     frames: int = 0
     ack_ms: list[float] = field(default_factory=list)
     wall_s: float = 0.0
+    first_ack_unix_s: float | None = None
 
     def summary(self) -> dict[str, Any]:
         """JSON-ready summary (ack latency p50 / p99)."""
@@ -62,6 +66,7 @@ class ReplayStats:
             "ack_ms_p50": float(np.percentile(acks, 50)),
             "ack_ms_p99": float(np.percentile(acks, 99)),
             "wall_s": self.wall_s,
+            "first_ack_unix_s": self.first_ack_unix_s,
         }
 
 
@@ -77,7 +82,8 @@ def replay_timeline(
 
     Args:
         client: A connected client (``wait_until_ready`` already called).
-        timeline: ``ngm_service.datasets.Timeline`` (keyframe, graph-update and frame events).
+        timeline: ``ngm_service.datasets.Timeline`` (keyframe, graph-update and frame events),
+            or any sized iterable of them (e.g. a ``ReadAhead`` of one).
         rate_hz: Pace frame events at this rate (None: as fast as acknowledgements allow).
         progress: Show a tqdm progress bar on stderr.
         before_graph_update: Called with each graph-update event before it is sent (e.g. to
@@ -131,6 +137,8 @@ def _send_keyframe(client: NgmClient, event: Any, stats: ReplayStats) -> None:
         timestamp_s=float(frame.timestamp_s),
     )
     stats.ack_ms.append((time.perf_counter() - t0) * 1e3)
+    if stats.first_ack_unix_s is None:
+        stats.first_ack_unix_s = time.time()
     stats.keyframes += 1
     stats.duplicates += int(ack.duplicate)
 
@@ -213,6 +221,10 @@ def _timeline(args: argparse.Namespace) -> Any:
     return simulate_slam(open_dataset(args.spec), SlamSimConfig(**kw))
 
 
+def _print_warming(status: Any) -> None:
+    print(f"ngm-replay: note: {warming_note(status)}", file=sys.stderr)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``ngm-replay`` console script."""
     import json
@@ -223,16 +235,17 @@ def main(argv: Sequence[str] | None = None) -> int:
     except (ValueError, FileNotFoundError) as exc:
         print(f"ngm-replay: {exc}", file=sys.stderr)
         return 2
+    events = ReadAhead(timeline).start()  # the first images load while the service starts
     try:
         with NgmClient.connect(
             args.connect, args.map_id, connect_timeout_s=args.ready_timeout
         ) as ngm:
-            status = ngm.wait_until_ready(args.ready_timeout)
+            status = ngm.wait_until_ready(args.ready_timeout, on_warming=_print_warming)
             if args.lockstep and status.mode != "lockstep":
                 print(f"ngm-replay: note: the service runs in {status.mode} mode", file=sys.stderr)
             stats = replay_timeline(
                 ngm,
-                timeline,
+                events,
                 rate_hz=None if args.lockstep else args.rate,
                 progress=not args.no_progress,
             )
@@ -243,6 +256,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     except NgmError as exc:
         print(f"ngm-replay: {type(exc).__name__}: {exc}", file=sys.stderr)
         return 1
+    finally:
+        events.close()
     print(json.dumps(stats.summary(), indent=2))
     return 0
 

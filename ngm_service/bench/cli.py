@@ -1,5 +1,5 @@
 """``ngm-bench``: benchmarks of the method and the service (``live``, ``suite``, ``quality``,
-``query``, ``loop``, ``speed``, ``scale``, ``ablation``, ``soak``)."""
+``query``, ``loop``, ``speed``, ``scale``, ``ablation``, ``soak``, ``first-start``)."""
 
 from __future__ import annotations
 
@@ -9,6 +9,7 @@ import sys
 from pathlib import Path
 
 from ngm_service.bench.ablation import add_ablation_parser
+from ngm_service.bench.first_start import add_first_start_parser
 from ngm_service.bench.live import add_live_parser
 from ngm_service.bench.loop import add_loop_parser
 from ngm_service.bench.scale import add_scale_parser
@@ -100,6 +101,7 @@ def build_parser() -> argparse.ArgumentParser:
     add_suite_parser(sub)
     add_ablation_parser(sub)
     add_soak_parser(sub)
+    add_first_start_parser(sub)
     for name in NOT_IMPLEMENTED:
         s = sub.add_parser(name, help="not implemented yet")
         s.add_argument("rest", nargs=argparse.REMAINDER)
@@ -112,7 +114,9 @@ def main(argv: list[str] | None = None) -> int:
     if args.command in NOT_IMPLEMENTED:
         print(f"ngm-bench {args.command}: not implemented yet", file=sys.stderr)
         return EXIT_NOT_IMPLEMENTED
-    if args.command in ("speed", "scale", "loop", "live", "suite", "ablation", "soak"):
+    if args.command in (
+        "speed", "scale", "loop", "live", "suite", "ablation", "soak", "first-start"
+    ):  # fmt: skip
         return args.run(args) or 0
     if args.command == "query":
         return _query(args)

@@ -29,6 +29,7 @@ from ngm_service.core.types import (
     SdfResult,
     StepReport,
 )
+from ngm_service.engine.warm_up import WarmUpState
 
 
 class Lane(Enum):
@@ -171,8 +172,8 @@ class EngineStatus:
         uptime_s: Seconds since the engine started.
         training: Whether the worker trained within the last second.
         warnings: Operator warnings (e.g. device memory nearly full: keyframes refused).
-        warming: Kernels are still compiling in the background (the service is not at full
-            speed yet; status reports it not ready).
+        warm_up: Kernels still compiling in the background (the service works meanwhile,
+            slower: ``engine.warm_up``).
     """
 
     map: MapStatus
@@ -183,7 +184,7 @@ class EngineStatus:
     uptime_s: float
     training: bool
     warnings: tuple[str, ...] = ()
-    warming: bool = False
+    warm_up: WarmUpState = field(default_factory=lambda: WarmUpState(False))
 
 
 @dataclass(frozen=True)

@@ -39,6 +39,7 @@ from ngm_service.engine.mesh_bytes import MeshEncoder, encode_mesh
 from ngm_service.engine.periodic_save import PeriodicSave
 from ngm_service.engine.query_thread import QueryThread
 from ngm_service.engine.slow_jobs import check_cost, mesh_cells
+from ngm_service.engine.warm_up import WarmUp
 from ngm_service.engine.worker import EventCallback, Worker
 from ngm_service.engine.writer_lease import WriterLease
 from ngm_service.storage.config import StorageConfig
@@ -143,6 +144,12 @@ class MappingEngine:
             if data_dir is not None
             else None
         )
+
+    @property
+    def warm_up(self) -> WarmUp:
+        """The background compiles since the start; set ``expected_s`` and ``on_done`` before
+        ``start`` (``engine.warm_up``)."""
+        return self._worker.warm_up
 
     @property
     def mapper(self) -> MapperLike:

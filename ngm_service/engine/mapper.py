@@ -51,6 +51,8 @@ class Mapper(MapIngest, MapState):
         storage_cfg: Keyframe store settings (None = defaults).
         device: Device of the fields.
         seed: Seed of the bank initialisation and the instantiation grid shifts.
+        kernels_in_background: Load the numba CPU kernels in a thread of their own (a service:
+            it answers on the torch path meanwhile) instead of before construction returns.
     """
 
     def __init__(
@@ -61,6 +63,7 @@ class Mapper(MapIngest, MapState):
         storage_cfg: StorageConfig | None = None,
         device: torch.device | str = "cpu",
         seed: int = 0,
+        kernels_in_background: bool = False,
     ) -> None:
         self.map_cfg, self.training_cfg, self.query_cfg = map_cfg, training_cfg, query_cfg
         self.storage_cfg = storage_cfg or StorageConfig()
@@ -72,12 +75,17 @@ class Mapper(MapIngest, MapState):
         self._warm_lock = threading.Lock()
         self.reset()
         if self._uses_cpu_kernels():
-            # before any query (one path per process): ~2.5 s from numba's cache, ~15 s the
-            # first time after an install
-            cpu_kernels.prepare()
+            # 0.7-2.5 s from numba's cache, 15-40 s the first time after an install: before
+            # any query (one path per process), or beside them in a service
+            cpu_kernels.prepare(background=kernels_in_background)
 
     @classmethod
-    def from_settings(cls, settings: Any, device: torch.device | str | None = None) -> Mapper:
+    def from_settings(
+        cls,
+        settings: Any,
+        device: torch.device | str | None = None,
+        kernels_in_background: bool = False,
+    ) -> Mapper:
         """Build from ``NgmSettings`` (device: the chosen one, default the settings' or CPU)."""
         dev = (
             device
@@ -85,7 +93,13 @@ class Mapper(MapIngest, MapState):
             else ("cpu" if settings.device == "auto" else settings.device)
         )
         return cls(
-            settings.map, settings.training, settings.queries, settings.storage, dev, settings.seed
+            settings.map,
+            settings.training,
+            settings.queries,
+            settings.storage,
+            dev,
+            settings.seed,
+            kernels_in_background=kernels_in_background,
         )
 
     def reset(self) -> None:
@@ -131,11 +145,14 @@ class Mapper(MapIngest, MapState):
         """Start the background compiles of the training step now (see ``Trainer.warm_up``)."""
         self.trainer.warm_up()
 
-    @property
-    def warming(self) -> bool:
-        """True while background compiles of training or query kernels are running: the
-        service works meanwhile, eager and slower, and reports itself not ready yet."""
-        return self.trainer.compiling()
+    def warming_kernels(self) -> list[str]:
+        """Names of the kernels that compile in the background now (empty: full speed; the
+        service works meanwhile, eager and slower: ``engine.warm_up``)."""
+        names = []
+        if self._uses_cpu_kernels() and cpu_kernels.loading():
+            names.append("numba query kernels")
+        names += self.trainer.compiling_kernels()
+        return names
 
     # ---------------------------------------------------------------- training
     def train_step(self) -> StepReport:

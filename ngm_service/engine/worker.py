@@ -55,6 +55,7 @@ from ngm_service.engine.map_lock import MapLock
 from ngm_service.engine.query_batch import answer_batch
 from ngm_service.engine.sdf_chunks import SdfChunks
 from ngm_service.engine.slow_jobs import SlowJob
+from ngm_service.engine.warm_up import WarmUp
 from ngm_service.engine.worker_execution import CommandExecution, EventCallback, Lockstep
 from ngm_service.engine.worker_lanes import LaneService
 
@@ -100,6 +101,8 @@ class Worker(LaneService, CommandExecution):
         self._iterations_per_frame = iterations_per_frame
         self.device = device
         self.started_s = time.monotonic()
+        self.warm_up = WarmUp(mapper, cfg.warm_up_max_s)
+        """Background compiles since the start (the engine sets its estimate and record)."""
         self._save = save
         self.on_event = on_event
         self.faults = DeviceFaultLatch()
@@ -150,6 +153,7 @@ class Worker(LaneService, CommandExecution):
             while not stop.is_set() and not self.faults.tripped:
                 self._lanes.wake.clear()
                 busy = self.turn(train=not drain.is_set())
+                self.warm_up.poll()
                 self.version = self.mapper.map_version
                 if drain.is_set() and not busy:
                     return
@@ -169,14 +173,6 @@ class Worker(LaneService, CommandExecution):
                 warm_up()
             except Exception:  # queries and training run eager (or compile later) instead
                 logger.exception("%s failed", name)
-
-    @property
-    def warming(self) -> bool:
-        """Background compiles started at start still run (at most ``engine.warm_up_max_s``
-        after the start: a compile that hangs must not keep the service unready)."""
-        if time.monotonic() - self.started_s > self._cfg.warm_up_max_s:
-            return False
-        return bool(getattr(self.mapper, "warming", False))
 
     def turn(self, *, train: bool = True) -> bool:
         """One turn of the loop (see the module doc).

@@ -97,7 +97,7 @@ class CommandExecution:
             iterations_per_s=rate,
             uptime_s=time.monotonic() - self.started_s,
             training=bool(self.step_times) and now - self.step_times[-1] < 1.0,
-            warming=self.warming,
+            warm_up=self.warm_up.state(),
         )
 
     def _run_ingest(self, cmd: Command) -> Any:

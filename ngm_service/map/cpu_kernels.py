@@ -1,14 +1,15 @@
 """When CPU queries run on the numba kernels of ``map.numba_kernels``, and their inputs.
 
 The kernels serve queries without autograd on a CPU bank with the permutohedral encoding,
-once numba is installed and has compiled them: about 15 s the first time on a 2-core CPU (and
-in a fresh container without a kept cache), then ~2.5 s per process to load numba's cache.
-``prepare`` does that in the calling thread; ``Mapper`` calls it at construction, before any
-query can run, so that a process answers with one path throughout (the two agree to float
-rounding, not bit for bit). Where the kernels do not apply, or after a logged compile failure,
-callers get None and use the torch path. After the compile no other signature may compile: a
-call with unexpected types raises instead of stalling a query for seconds, and the caller
-falls back.
+once numba is installed and has compiled them: 15-40 s the first time on a 2-core CPU (and
+in a fresh container without a kept cache, ``core.compile_cache``), then 0.7-2.5 s per process
+to load numba's cache. ``prepare`` does that in the calling thread, or with ``background`` in a
+thread of its own: a service (``Mapper`` built with ``kernels_in_background``) answers on the
+torch path until the kernels are in, then on them (the two agree to float rounding, not bit
+for bit), and keyframe fusion runs in torch meanwhile (:func:`loading`). Where the kernels do
+not apply, or after a logged compile failure, callers get None and use the torch path. After
+the compile no other signature may compile: a call with unexpected types raises instead of
+stalling a query for seconds, and the caller falls back.
 """
 
 from __future__ import annotations
@@ -45,6 +46,7 @@ class _State:
         self.module: ModuleType | None = None  # set once compiled
         self.failed = False
         self.warned: set[str] = set()
+        self.thread: threading.Thread | None = None  # a background load, once started
 
 
 _STATE = _State()
@@ -59,17 +61,35 @@ def available() -> bool:
     return True
 
 
-def prepare() -> ModuleType | None:
-    """Compile (or load from numba's cache) the kernels, once per process, in the calling
-    thread; concurrent callers wait for the one compile.
+def prepare(background: bool = False) -> ModuleType | None:
+    """Compile (or load from numba's cache) the kernels, once per process; concurrent callers
+    wait for the one compile (a background one included).
+
+    Args:
+        background: Start the compile in a thread of its own and return at once.
 
     Returns:
-        The kernel module, or None (numba not installed, or the compile failed: logged).
+        The kernel module, or None (numba not installed, the compile failed: logged, or it
+        runs in the background still).
     """
+    if background:
+        with _STATE.lock:
+            if _STATE.module is None and not _STATE.failed and _STATE.thread is None:
+                # not niced: numba's worker threads start from it and would inherit that
+                name = "ngm-numba-compile"
+                _STATE.thread = threading.Thread(target=prepare, daemon=True, name=name)
+                _STATE.thread.start()
+        return _STATE.module
     with _STATE.lock:
         if _STATE.module is None and not _STATE.failed and available():
             _compile()
     return _STATE.module
+
+
+def loading() -> bool:
+    """True while a background compile started by ``prepare(background=True)`` runs."""
+    thread = _STATE.thread
+    return thread is not None and thread.is_alive()
 
 
 def ready() -> ModuleType | None:
@@ -88,7 +108,7 @@ def _compile() -> None:
         from ngm_service.map import numba_kernels as nk
 
         t0 = time.perf_counter()
-        logger.info("loading or compiling the numba query kernels (~15 s the first time)")
+        logger.info("loading or compiling the numba query kernels (15-60 s the first time)")
         from ngm_service.map import numba_prior as npk
         from ngm_service.map import numba_surface as nsf
 

@@ -234,9 +234,10 @@ class Encoding(ABC):
         self._train_fn.wait(timeout_s)
         self._infer_fn.wait(timeout_s)
 
-    def compiling(self) -> bool:
-        """True while a background compile is still running."""
-        return self._train_fn.compiling() or self._infer_fn.compiling()
+    def compiling_kernels(self) -> list[str]:
+        """Names of the encoding kernels that compile in the background now."""
+        kinds = (("training", self._train_fn), ("query", self._infer_fn))
+        return [f"{kind} encoding (torch.compile)" for kind, fn in kinds if fn.compiling()]
 
     @property
     def compile_active(self) -> bool:

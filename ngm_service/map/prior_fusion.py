@@ -115,7 +115,12 @@ def _fuse_numba(
     tau: float,
     depth_range_m: tuple[float, float],
 ) -> np.ndarray | None:
-    """Per-slot hits of the numba kernel, or None without numba."""
+    """Per-slot hits of the numba kernel, or None without numba (or while it compiles in the
+    background: a call now would wait for numba's compiler lock, seconds to a minute)."""
+    from ngm_service.map import cpu_kernels
+
+    if cpu_kernels.loading():
+        return None
     try:
         from ngm_service.map import numba_prior
     except ImportError:

@@ -230,9 +230,12 @@ class Trainer:
         out = self.bank.forward(ids, batch.p_W, leaves).reshape(B, R, S, 4)
         self._losses(out, *batch_tensors(batch))  # starts the compiles; the result is dropped
 
-    def compiling(self) -> bool:
-        """True while a background compile of the step (encoding, losses) is running."""
-        return self.bank.encoding.compiling() or self._losses.compiling()
+    def compiling_kernels(self) -> list[str]:
+        """Names of the torch kernels of the step and of queries that compile now."""
+        names = self.bank.encoding.compiling_kernels()
+        if self._losses.compiling():
+            names.append("training losses (torch.compile)")
+        return names
 
     def wait_compiled(self, timeout_s: float | None = None) -> None:
         """Block until background compiles (encoding, losses) have finished (benchmarks)."""

@@ -13,13 +13,15 @@ Example:
 
 from __future__ import annotations
 
+import sys
 import time
 from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
 
-from ngm_client import NgmClient, NgmTimeout
+from ngm_client import NgmClient, NgmTimeout, warming_note
+from ngm_service.transport.service_process import START_TIMEOUT_S
 
 _W, _H, _F = 640, 480, 525.0
 _WALL_Z_M = 2.0
@@ -199,6 +201,9 @@ def measure_query_latency(
         endpoint, map_id, connect_timeout_s=ready_timeout_s, timeout_s=60.0
     ) as ngm:
         status = ngm.wait_until_ready(ready_timeout_s)
+        if status.warming:  # time the service at full speed; go on if it is not by then
+            print(f"ngm-bench query: {warming_note(status)}; waiting for it", file=sys.stderr)
+            status = ngm.wait_until_warm(START_TIMEOUT_S)
         ingest = measure_ingest(ngm, keyframes, first_keyframe_id) if keyframes else {}
         before = _wait_training(ngm)
         sdf = measure_sdf(ngm, sizes, reps, keyframes)

@@ -188,6 +188,9 @@ def status_to_wire(st: EngineStatus, **service: Any) -> StatusReply:
         last_graph_seq=m.last_graph_seq,
         field_steps_min=m.field_steps_min,
         field_steps_median=m.field_steps_median,
+        warming=st.warm_up.warming,
+        warming_kernels=list(st.warm_up.kernels),
+        warming_s_left=st.warm_up.s_left,
         **{"warnings": list(st.warnings), **service},
     )
 

@@ -156,9 +156,7 @@ class Handlers:
         decode(payload, StatusRequest, allow_empty=True)
         timeout_s = self.info.query_timeout_s
         st = self.engine.call(GetStatus(deadline_s=self._deadline(timeout_s)), timeout_s)
-        facts = self._service_facts()
-        facts["ready"] = facts["ready"] and not st.warming  # at full speed only after compiles
-        return encode(convert.status_to_wire(st, **facts))
+        return encode(convert.status_to_wire(st, **self._service_facts()))
 
     def save(self, payload: bytes) -> bytes:
         """``AdminRequest`` -> ``Ack`` with the checkpoint's file name in ``detail`` (e.g.

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import contextlib
 import ctypes
+import os
 import shutil
 import signal
 import socket
@@ -37,6 +38,21 @@ def free_loopback_port() -> int:
         return int(s.getsockname()[1])
 
 
+def child_env(changes: dict[str, str | None] | None) -> dict[str, str]:
+    """This process's environment with ``changes`` applied (None removes a variable)."""
+    env = dict(os.environ)
+    for key, value in (changes or {}).items():
+        if value is None:
+            env.pop(key, None)
+        else:
+            env[key] = value
+    return env
+
+
+def _quiet(_status: Any) -> None:
+    """No note at ready: ``connect`` says it once, with what it does about it."""
+
+
 def _die_with_parent() -> None:
     # Linux: SIGTERM the service if the benchmark process dies without running its finally
     # (SIGKILL, OOM), so no orphan keeps training on the shared cores. Best effort elsewhere.
@@ -56,6 +72,8 @@ class ServiceProcess:
         prefix: Name prefix of the temporary folder ``tmp`` (the log, the settings, the data
             dir; removed after a clean stop).
         data_dir: Serve with ``--data-dir <tmp>/data`` (``self.data_dir``); else no data dir.
+        env: Environment variables to set (a value None removes the variable), e.g. empty
+            kernel caches for a first start.
     """
 
     def __init__(
@@ -66,6 +84,7 @@ class ServiceProcess:
         extra_args: tuple[str, ...] = (),
         prefix: str = "ngm-live-",
         data_dir: bool = False,
+        env: dict[str, str | None] | None = None,
     ) -> None:
         self.endpoint = f"tcp/127.0.0.1:{free_loopback_port()}"
         self.tmp = Path(tempfile.mkdtemp(prefix=prefix))
@@ -84,9 +103,13 @@ class ServiceProcess:
         if self.data_dir is not None:
             cmd += ["--data-dir", str(self.data_dir)]
         self.cmd = [*cmd, "--mode", "continuous", "--listen", self.endpoint, *extra_args]
+        self.env = child_env(env)
         self.proc: subprocess.Popen[bytes] | None = None
         self.exit_code: int | None = None
         """The service's exit code once stopped (0: clean shutdown)."""
+        self.after_bye: str | None = None
+        """Once stopped: what it printed after its last line, ``bye`` ("" for a clean exit;
+        None: it never said bye)."""
 
     def __enter__(self) -> ServiceProcess:
         self.start()
@@ -103,19 +126,34 @@ class ServiceProcess:
                 stdout=out,
                 stderr=subprocess.STDOUT,
                 stdin=subprocess.DEVNULL,
+                env=self.env,
                 preexec_fn=_die_with_parent if sys.platform == "linux" else None,
             )
         self._log(f"service starting (pid {self.proc.pid}, {self.endpoint}, log {self.log_path})")
 
-    def connect(self, timeout_s: float = START_TIMEOUT_S) -> Any:
-        """Connect a client and wait until the service reports ready.
+    def connect(self, timeout_s: float = START_TIMEOUT_S, full_speed: bool = True) -> Any:
+        """Connect a client and wait until the service reports ready and, with ``full_speed``,
+        until it no longer warms up (what a benchmark times is the service at full speed; a
+        service still warming after ``timeout_s`` is used all the same, with a note).
 
         Returns:
-            ``(client, first ready status)``; close the client before leaving the block.
+            ``(client, status)``; close the client before leaving the block.
 
         Raises:
             RuntimeError: The process exited, or was not ready within ``timeout_s``.
         """
+        deadline = time.monotonic() + timeout_s
+        client, status = self._connect_ready(timeout_s)
+        if full_speed and status.warming:
+            from ngm_client import warming_note
+
+            self._log(f"{warming_note(status)}; waiting for full speed")
+            status = client.wait_until_warm(max(1.0, deadline - time.monotonic()))
+            if status.warming:
+                self._log("still warming up: going on with the service as it is")
+        return client, status
+
+    def _connect_ready(self, timeout_s: float) -> Any:
         from ngm_client import NgmClient, NgmError
 
         deadline = time.monotonic() + timeout_s
@@ -131,7 +169,8 @@ class ServiceProcess:
                         client = NgmClient.connect(
                             self.endpoint, connect_timeout_s=min(2.0, remaining), timeout_s=30.0
                         )
-                    return client, client.wait_until_ready(min(2.0, remaining))
+                    ready = client.wait_until_ready(min(2.0, remaining), on_warming=_quiet)
+                    return client, ready
                 except NgmError:
                     continue
         except BaseException:
@@ -143,11 +182,12 @@ class ServiceProcess:
         if self.proc is not None and self.proc.poll() is not None:
             raise RuntimeError(f"the service exited with code {self.proc.returncode}")
 
-    def stop(self, failed: bool = False) -> None:
-        """Stop the process (SIGINT, then SIGKILL); keep and show the log when ``failed``."""
+    def stop(self, failed: bool = False, sig: int = signal.SIGINT) -> None:
+        """Stop the process (``sig``, SIGINT by default, then SIGKILL); keep and show the log
+        when ``failed``. Sets ``exit_code`` and ``after_bye``."""
         proc = self.proc
         if proc is not None and proc.poll() is None:
-            proc.send_signal(signal.SIGINT)
+            proc.send_signal(sig)
             try:
                 proc.wait(STOP_TIMEOUT_S)
             except subprocess.TimeoutExpired:
@@ -155,6 +195,7 @@ class ServiceProcess:
                 proc.wait(10)
         code = None if proc is None else proc.returncode
         self.exit_code = code
+        self.after_bye = self._after_bye()
         if failed:
             print(self.tail(), file=sys.stderr)
             print(f"ngm-service log kept in {self.log_path} (exit code {code})", file=sys.stderr)
@@ -163,6 +204,15 @@ class ServiceProcess:
             self._log(f"note: service exit code {code} at shutdown (log {self.log_path})")
         else:
             shutil.rmtree(self.tmp, ignore_errors=True)
+
+    def _after_bye(self) -> str | None:
+        """What the service printed after its last log line (``... bye``); None without one."""
+        try:
+            lines = self.log_path.read_text(errors="replace").splitlines()
+        except OSError:
+            return None
+        ends = [i for i, line in enumerate(lines) if line.endswith(" bye")]
+        return "\n".join(lines[ends[-1] + 1 :]) if ends else None
 
     def tail(self, lines: int = 40) -> str:
         """The last ``lines`` lines of the service log."""

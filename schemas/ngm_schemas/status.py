@@ -30,8 +30,19 @@ class StatusReply(WireMessage):
     """Version of the service package."""
 
     ready: bool
-    """The service answers queries at full speed: map loaded, engine running and the kernels it
-    compiles at start ready (meanwhile it works, eager and slower)."""
+    """The service accepts keyframes and answers queries: map loaded, engine running. It may
+    still be ``warming`` (slower until its kernels are compiled)."""
+
+    warming: bool = False
+    """Kernels still compile in the background (a first start, or a new cache): everything
+    works meanwhile, slower (training eager, queries on the torch path)."""
+
+    warming_kernels: list[Annotated[str, Field(max_length=128)]] = Field(default=[], max_length=16)
+    """Names of the kernels that still compile, e.g. ``"numba query kernels"``."""
+
+    warming_s_left: NonNegFloat | None = None
+    """Estimated seconds until full speed, from the last warm-up with this kernel cache (None:
+    not known)."""
 
     device: str = Field(max_length=64)
     """Compute device, e.g. ``"cuda:0"`` or ``"cpu"``."""
