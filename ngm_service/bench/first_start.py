@@ -152,20 +152,26 @@ STOP_SETTINGS = {
 are what a stop meets) and a small training step."""
 
 
-def stop_cycles(n: int, root: Path, training: bool, seed: int = 0) -> list[dict[str, Any]]:
+def stop_cycles(
+    n: int, root: Path, training: bool, seed: int = 0, workers: int = 1, idle_max_s: float = 3.0
+) -> list[dict[str, Any]]:
     """``n`` starts of ``serve``, each stopped by SIGINT or SIGTERM in turn while torch still
-    compiles (an empty inductor cache per cycle), after a random 0-3 s idle or (``training``)
-    once three keyframes are in and it has trained.
+    compiles (an empty inductor cache per cycle), after a random 0 to ``idle_max_s`` idle
+    (with ``training``: once three keyframes are in and it has trained), ``workers`` services
+    at a time.
 
     Returns:
         Per cycle: ``signal``, ``exit_code``, ``after_bye`` ("" when clean), ``warming`` (at
         the stop), ``clean``.
     """
     import random
+    from concurrent.futures import ThreadPoolExecutor
 
     rng = random.Random(seed)
     frames = _tiny_frames() if training else []
-    return [_one_stop(i, root, frames, rng.uniform(0.0, 3.0)) for i in range(n)]
+    idle = [rng.uniform(0.0, idle_max_s) for _ in range(n)]
+    with ThreadPoolExecutor(max(1, workers)) as pool:
+        return list(pool.map(lambda i: _one_stop(i, root, frames, idle[i]), range(n)))
 
 
 def _one_stop(i: int, root: Path, frames: list[Any], idle_s: float) -> dict[str, Any]:

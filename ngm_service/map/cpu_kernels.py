@@ -116,7 +116,7 @@ def _compile() -> None:
         _run_tiny_prior(npk, nsf)
         kernels = (
             nk.permuto_blend, nk.knn_brute, npk.fuse, npk.prior_volumes, npk.prior_gradient,
-            nsf.mark_surface_cells,
+            npk.prior_sample, nsf.mark_surface_cells,
         )  # fmt: skip
         for kernel in kernels:
             kernel.disable_compile()  # other signatures raise instead of compiling
@@ -174,6 +174,10 @@ def _run_tiny_prior(npk: ModuleType, nsf: ModuleType) -> None:
         np.zeros((1, 3), f32), np.zeros((1, 2), np.int64), np.zeros((1, 2), f32), T_W_F,
         f32(0.5), f32(10.0), f32(1e-3), f32(1e-3), tsdf, w, n, np.zeros((1, 3), f32),
     )  # fmt: skip
+    npk.prior_sample(
+        np.zeros(1, np.int64), np.zeros((1, 3), f32), n, tsdf, w, rgb, cw, True,
+        np.zeros(1, f32), np.zeros((1, 3), f32), np.zeros(1, f32),
+    )  # fmt: skip
 
 
 def _arg(a: np.ndarray, dtype: type) -> np.ndarray:
@@ -195,6 +199,37 @@ def run_kernel(what: str, kernel: Any, *args: Any) -> bool:
             logger.warning("numba %s failed, using the torch path: %s", what, exc)
         return False
     return True
+
+
+def prior_sample(prior: Any, field: Any, u: Any, with_color: bool = True) -> tuple | None:
+    """``FieldPrior.sample`` of CPU tensors without autograd by the numba kernel: ``(s [P],
+    rgb [P, 3], coverage [P])`` float32 tensors, or None where the torch path serves (not
+    compiled, loading, or inputs it must not read). ``with_color=False`` leaves the colour
+    at ``NO_DATA_RGB`` (the coverage pass of a query reads only the coverage)."""
+    import torch
+
+    nk = ready()
+    if nk is None or u.requires_grad or u.device.type != "cpu" or field.device.type != "cpu":
+        return None
+    from ngm_service.map import numba_prior as npk
+
+    P = int(field.shape[0])
+    f = _arg(field.numpy(), np.int64).reshape(-1)
+    pts = _arg(u.detach().numpy(), np.float32).reshape(-1, 3)
+    if pts.shape[0] != P or (P and not 0 <= f.min() <= f.max() < prior.capacity):
+        return None  # the kernel reads without bounds checks
+    s, col, cov = np.empty(P, np.float32), np.empty((P, 3), np.float32), np.empty(P, np.float32)
+    color = bool(prior.color and with_color)
+    one = np.zeros(1, np.uint8)
+    grids = (
+        prior.tsdf.numpy().reshape(-1), prior.weight.numpy().reshape(-1),
+        prior.rgb.numpy().reshape(-1) if color else one,
+        prior.color_weight.numpy().reshape(-1) if color else one,
+    )  # fmt: skip
+    if not run_kernel("prior sample", npk.prior_sample, f, pts, prior.n, *grids, color,
+                      s, col, cov):  # fmt: skip
+        return None
+    return torch.from_numpy(s), torch.from_numpy(col), torch.from_numpy(cov)
 
 
 def knn(

@@ -1,8 +1,9 @@
 """The prior's depth fusion as a numba kernel (``fuse``), the CPU hot path of ``map.prior_fusion``.
 
 The lookups of the fused prior (``prior_at``, which the query kernel ``map.numba_kernels``
-inlines, and the blended ``prior_volumes`` / ``prior_gradient`` for meshing) live in
-``map.numba_prior_blend`` and are re-exported here.
+inlines, ``prior_sample`` for training and the torch query path, and the blended
+``prior_volumes`` / ``prior_gradient`` for meshing) live in ``map.numba_prior_blend`` and are
+re-exported here.
 
 Importing this module needs numba; ``map.prior_fusion`` and ``map.cpu_kernels`` import it only
 when numba is installed. The arithmetic follows the torch reference (``map.prior_fusion``,
@@ -17,10 +18,10 @@ from __future__ import annotations
 import numpy as np
 from numba import njit, prange
 
-from ngm_service.map.numba_prior_blend import prior_at, prior_gradient, prior_volumes
+from ngm_service.map.numba_prior_blend import prior_at, prior_gradient, prior_sample, prior_volumes
 from ngm_service.map.prior import TSDF_SCALE
 
-__all__ = ["fuse", "prior_at", "prior_gradient", "prior_volumes"]
+__all__ = ["fuse", "prior_at", "prior_gradient", "prior_sample", "prior_volumes"]
 
 _F32 = np.float32
 _SCALE = _F32(TSDF_SCALE)

@@ -62,6 +62,30 @@ def prior_at(u0, u1, u2, f, n, tsdf, weight, rgb, cweight, use_color, out):
     return cov
 
 
+_SAMPLE_CHUNK = 256
+"""Points per task of ``prior_sample`` (its scratch is allocated once per task)."""
+
+
+@njit(parallel=True, nogil=True, boundscheck=False, cache=True)
+def prior_sample(field, u, n, tsdf, weight, rgb, cweight, use_color, s, col, cov):
+    """``FieldPrior.sample`` without autograd: the trilinear prior of ``field[p]`` at unit-cube
+    point ``u[p]`` in one pass (the weights once for SDF and colour, no temporaries).
+
+    Args:
+        field: int64 ``[P]`` slots; u: float32 ``[P, 3]``; n: grid points per axis.
+        tsdf, weight, rgb, cweight: the flat grids (``rgb``/``cweight`` unread without
+            ``use_color``).
+        s, col, cov: float32 ``[P]``, ``[P, 3]``, ``[P]`` written (as ``sample`` returns).
+    """
+    P = field.shape[0]
+    for c in prange((P + _SAMPLE_CHUNK - 1) // _SAMPLE_CHUNK):
+        pv = np.empty(4, np.float32)
+        for p in range(c * _SAMPLE_CHUNK, min(P, (c + 1) * _SAMPLE_CHUNK)):
+            cov[p] = prior_at(u[p, 0], u[p, 1], u[p, 2], field[p], n, tsdf, weight, rgb,
+                              cweight, use_color, pv)  # fmt: skip
+            col[p, 0], col[p, 1], col[p, 2], s[p] = pv[0], pv[1], pv[2], pv[3]
+
+
 @njit(inline="always")
 def _unit(x, y, z, T_W_F, f, inv_2r, u):
     """``u = R^T (p - t) / (2 r) + 1/2`` of a point in field f (as ``numba_kernels``)."""

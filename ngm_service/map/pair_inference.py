@@ -216,7 +216,7 @@ def prior_coverage(bank: FieldBank, field: Tensor, p_W: Tensor) -> Tensor:
         return p_W.new_ones(field.shape[0])
     field = on(field, bank.device, torch.long)
     u = unit_cube_pairs(bank, field, on(p_W, bank.device, torch.float32))
-    return bank.prior.sample(field, u)[2]
+    return bank.prior.sample(field, u, with_color=False)[2]
 
 
 def warm_up_pairs(bank: FieldBank, wait: bool) -> None:

@@ -23,6 +23,7 @@ from torch import Tensor
 
 from ngm_service.core.errors import IncompatibleState
 from ngm_service.core.growth import grown
+from ngm_service.map import cpu_kernels
 from ngm_service.map.config import PriorConfig
 
 TSDF_SCALE = 32767.0
@@ -118,17 +119,36 @@ class FieldPrior:
         return hit
 
     # ------------------------------------------------------------- evaluation
-    def sample(self, field: Tensor, u: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    def sample(
+        self, field: Tensor, u: Tensor, with_color: bool = True
+    ) -> tuple[Tensor, Tensor, Tensor]:
         """Prior at points given in each field's unit cube (``u = p_F / (2 r) + 1/2``).
+
+        The grids are constants of a step or a query: without a gradient in ``u``, on CPU,
+        the numba kernel reads them in one pass (``cpu_kernels.prior_sample``; the trilinear
+        weights once for SDF and colour, no temporaries); otherwise torch ops do
+        (:meth:`sample_torch`, differentiable in ``u``).
 
         Args:
             field: int64 ``[P]`` slot of each point.
             u: ``[P, 3]`` unit-cube coordinates (differentiable).
+            with_color: False leaves the colour at ``NO_DATA_RGB`` (callers that read only
+                the coverage or the SDF).
 
         Returns:
             ``s [P]`` (``NO_DATA_S`` where uncovered), ``rgb [P, 3]`` in [0, 1]
             (``NO_DATA_RGB`` where no colour) and ``coverage [P]`` in [0, 1].
         """
+        if self.device.type == "cpu" and not u.requires_grad and u.dtype == torch.float32:
+            done = cpu_kernels.prior_sample(self, field, u, with_color)
+            if done is not None:
+                return done
+        return self.sample_torch(field, u, with_color)
+
+    def sample_torch(
+        self, field: Tensor, u: Tensor, with_color: bool = True
+    ) -> tuple[Tensor, Tensor, Tensor]:
+        """:meth:`sample` as torch ops (any device; differentiable in ``u``)."""
         n = self.n
         g = u * float(n - 1)
         inside = ((g >= 0) & (g <= n - 1)).all(dim=-1)
@@ -144,7 +164,7 @@ class FieldPrior:
         t = self.tsdf.view(-1)[idx].to(g.dtype) * (1.0 / TSDF_SCALE)
         s = (a * t).sum(dim=1) / coverage.clamp_min(1e-12)
         s = torch.where(coverage > 0, s, torch.full_like(s, NO_DATA_S))
-        if not self.color:
+        if not (self.color and with_color):
             rgb = torch.full((field.shape[0], 3), NO_DATA_RGB, dtype=g.dtype, device=g.device)
             return s, rgb, coverage
         ac = tri * ((self.color_weight.view(-1)[idx] > 0) & inside[:, None]).to(tri.dtype)

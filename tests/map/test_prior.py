@@ -61,6 +61,38 @@ def test_sample_renormalises_over_the_observed_corners() -> None:
     assert s.item() == pytest.approx(0.5, abs=1e-4)
 
 
+@pytest.mark.parametrize("color", [True, False])
+def test_kernel_sample_equals_the_torch_reference(color: bool) -> None:
+    """The numba read (no autograd, CPU) and the torch ops agree, with and without colour, at
+    observed, partly observed and uncovered points and outside the cube; a point that needs
+    a gradient takes the torch path."""
+    from ngm_service.map import cpu_kernels
+
+    if cpu_kernels.prepare() is None:
+        pytest.skip("numba kernels unavailable")
+    p = prior(0.1, color, 4)
+    g = torch.Generator().manual_seed(1)
+    p.tsdf[:] = torch.randint(-32767, 32768, p.tsdf.shape, generator=g).to(torch.int16)
+    p.weight[:] = torch.randint(0, 3, p.weight.shape, generator=g).to(torch.uint8)
+    if color:
+        p.rgb[:] = torch.randint(0, 256, p.rgb.shape, generator=g).to(torch.uint8)
+        p.color_weight[:] = torch.randint(0, 2, p.color_weight.shape, generator=g).to(torch.uint8)
+    field = torch.randint(0, 4, (5000,), generator=g)
+    u = torch.rand(5000, 3, generator=g) * 1.2 - 0.1  # some outside the cube
+    for with_color in (True, False):
+        fast = cpu_kernels.prior_sample(p, field, u, with_color)
+        assert fast is not None
+        want = p.sample_torch(field, u, with_color)
+        for a, b in zip(fast, want, strict=True):
+            torch.testing.assert_close(a, b, atol=1e-6, rtol=0)
+    leaf = u.clone().requires_grad_()
+    s, _, _ = p.sample(field, leaf)
+    s.sum().backward()
+    assert leaf.grad is not None and leaf.grad.abs().sum() > 0
+    assert cpu_kernels.prior_sample(p, field, leaf) is None
+    assert cpu_kernels.prior_sample(p, torch.full((3,), 4), u[:3]) is None, "slot out of range"
+
+
 def wall_keyframe(z_wall: float = 1.5, width: int = 48, height: int = 40):
     """A camera at the origin looking along +z at a wall at z = ``z_wall`` (colour by column)."""
     k = Intrinsics(30.0, 30.0, (width - 1) / 2, (height - 1) / 2, width, height)
