@@ -4,7 +4,7 @@ that build its requests (intrinsics, wire messages with the field named on a bad
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, TypeVar
 
@@ -60,6 +60,7 @@ class Mesh:
         num_faces: Triangle count.
         map_version: Map version the mesh was extracted from.
         extract_s: Extraction time in the service, seconds.
+        timings: Where the service spent the request's time (``MeshReply.timings``).
     """
 
     format: str
@@ -71,6 +72,7 @@ class Mesh:
     num_faces: int
     map_version: int
     extract_s: float
+    timings: dict[str, float] = field(default_factory=dict)
 
     @staticmethod
     def from_reply(r: MeshReply) -> Mesh:
@@ -85,6 +87,7 @@ class Mesh:
             num_faces=r.num_faces,
             map_version=r.map_version,
             extract_s=r.extract_s,
+            timings=dict(r.timings),
         )
 
     def save(self, path: str | Path) -> Path:

@@ -143,10 +143,23 @@ def _status_fields(st: Any, prefix: str) -> dict[str, Any]:
     }
 
 
+def mesh_breakdown(timings: dict[str, float], round_trip_s: float) -> dict[str, float]:
+    """Where a mesh request's round trip went: the service's stages (``MeshReply.timings``)
+    and ``transfer_s``, the rest (reply encoding, Zenoh, decoding in the client)."""
+    out = {k: round(float(v), 4) for k, v in timings.items()}
+    out["transfer_s"] = round(max(0.0, round_trip_s - sum(timings.values())), 4)
+    return out
+
+
 def _timed_mesh(ngm: Any) -> tuple[Any, float]:
     t0 = time.perf_counter()
     mesh = ngm.mesh(voxel_size_m=MESH_VOXEL_M, format="arrays", timeout_s=MESH_TIMEOUT_S)
     return mesh, time.perf_counter() - t0
+
+
+def _parts(mesh: Any, round_trip_s: float) -> str:
+    parts = mesh_breakdown(mesh.timings, round_trip_s)
+    return ", ".join(f"{k[:-2]} {v:.2f}" for k, v in parts.items() if v >= 0.005)
 
 
 def stream_through_service(sc: LiveScenario, ngm: Any, args: argparse.Namespace, log: Any) -> dict:
@@ -158,13 +171,16 @@ def stream_through_service(sc: LiveScenario, ngm: Any, args: argparse.Namespace,
     st_end = ngm.status()
     log(f"stream done in {stats.wall_s:.1f} s: {status_line(st_end)}")
     mesh_end, end_s = _timed_mesh(ngm)
-    log(f"end mesh: {mesh_end.num_vertices} vertices in {end_s:.1f} s")
+    log(f"end mesh: {mesh_end.num_vertices} vertices in {end_s:.1f} s ({_parts(mesh_end, end_s)})")
     log(f"settling {args.settle_s:g} s")
     time.sleep(max(0.0, args.settle_s))
     st_settled = ngm.status()
     log(f"settled: {status_line(st_settled)}")
     mesh_settled, settled_s = _timed_mesh(ngm)
-    log(f"settled mesh: {mesh_settled.num_vertices} vertices in {settled_s:.1f} s")
+    log(
+        f"settled mesh: {mesh_settled.num_vertices} vertices in {settled_s:.1f} s "
+        f"({_parts(mesh_settled, settled_s)})"
+    )
     return {
         "stats": stats,
         "status_end": st_end,
@@ -263,6 +279,7 @@ def _record(args: Any, sc: LiveScenario, run: dict, ready: Any, evaluate: Any) -
         rec.update({f"{prefix}{k}": metrics.get(k) for k in METRIC_KEYS})
         rec[f"{prefix}mesh_s"] = round_trip_s
         rec[f"{prefix}mesh_extract_s"] = mesh.extract_s
+        rec[f"{prefix}mesh_timings"] = mesh_breakdown(mesh.timings, round_trip_s)
         rec[f"{prefix}vertices"] = mesh.num_vertices
     rec.update(_status_fields(st_end, "end_"))
     rec.update(_status_fields(st_set, "settled_"))

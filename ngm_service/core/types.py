@@ -104,12 +104,18 @@ class MeshResult:
         faces: int32 [F, 3].
         colors: uint8 [V, 3].
         extract_s: Wall time of the extraction, seconds.
+        timings: Where a request's time went, seconds: the extraction's own stages
+            (``evaluate_s``, ``march_s``, ``weld_s``, ``setup_s``) and, through the engine,
+            ``queue_s`` (waiting for the worker), ``refusion_s`` (waiting for the keyframes and
+            prior re-fusions before it: read your writes) and ``other_work_s`` (training and
+            ingest between its units).
     """
 
     vertices_W: np.ndarray
     faces: np.ndarray
     colors: np.ndarray
     extract_s: float = 0.0
+    timings: dict[str, float] = field(default_factory=dict)
 
 
 @dataclass(frozen=True)

@@ -54,6 +54,8 @@ class Command:
     abandoned: bool = field(default=False, init=False, repr=False, kw_only=True)
     """The caller stopped waiting (``MappingEngine.call`` timed out): a command cut into
     units (mesh, render, a big SDF query) is dropped before its next unit."""
+    created_s: float = field(default_factory=time.perf_counter, init=False, repr=False)
+    """``time.perf_counter()`` when it was made (a mesh reports its time in the queue)."""
     lane = Lane.INGEST
 
     def expired(self, now_s: float | None = None) -> bool:

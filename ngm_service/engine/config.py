@@ -39,10 +39,22 @@ class EngineConfig(BaseModel):
     mesh blocks; sized from the units before it). The map lock is held for a unit, so an SDF
     query waits at most about this long for one."""
     slow_share: float = Field(0.33, gt=0, le=1)
-    """While training runs, mesh and render units get at most this fraction of the worker's
-    time (training and ingest the rest): the largest render or mesh slows training by about a
-    third at most, never stalls it. 1: one unit per turn whatever its cost. Without training (no
-    data, lockstep between keyframes, draining) slow queries run at full speed."""
+    """While training runs, mesh and render units beyond their first ``slow_burst_s`` get at
+    most this fraction of the worker's time (training and ingest the rest): the largest render
+    or mesh slows training by about a third at most, never stalls it. 1: one unit per turn
+    whatever its cost. Without training (no data, lockstep between keyframes, draining) slow
+    queries run at full speed."""
+    slow_burst_s: float = Field(5.0, ge=0)
+    """The first seconds of work of a mesh or render run with training held back (a step
+    only every ``max_train_gap_s``): a client waits for it, and a map's mesh is a few seconds
+    of work (a 4-room apartment at 2 cm: ~4 s on a 2-core CPU; at 1/3 of the worker it took
+    54.5 s). Beyond it, ``slow_share``: a huge render or mesh still cannot stall training."""
+    slow_waits_for_repair: bool = False
+    """A mesh or render waits for the priors a graph update left stale to be fused again
+    (``map.prior_upkeep``: ~1.3 ms per field and contributing keyframe, seconds after a loop
+    closure). Off: it starts once the keyframes and graph updates before it are applied (the
+    map stands where the graph says at once) and the repair goes on between its units; the
+    blocks it repairs later are recomputed by the next mesh."""
     max_render_cost: int = Field(67_108_864, ge=1)
     """Largest render accepted, in pixel-samples: width x height x the samples of one ray
     (coarse surface search to the far plane, depth samples, normals: ``render_samples_per_ray``

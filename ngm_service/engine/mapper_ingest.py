@@ -7,6 +7,7 @@ Ingest is idempotent: keyframes are deduplicated by id and graph updates by ``se
 
 from __future__ import annotations
 
+import logging
 import time
 from contextlib import AbstractContextManager, nullcontext
 from dataclasses import dataclass
@@ -20,6 +21,8 @@ from ngm_service.map.instantiation import add_planned_fields, plan_fields
 from ngm_service.map.prior_fusion import fuse_into_bank
 from ngm_service.map.prior_upkeep import StoredView, refuse_slot, stale_slots
 from ngm_service.training.trainer import observed_fields
+
+logger = logging.getLogger(__name__)
 
 
 @dataclass(frozen=True)
@@ -113,6 +116,12 @@ class MapIngest:
         poses = {k: self.anchors.keyframe_pose(k) for k in self.anchors.keyframe_ids()}
         stale += stale_slots(prior, self.bank.T_W_F, poses, self.map_cfg.prior.refuse_tolerance_m)
         self._prior_stale.update(dict.fromkeys(stale))
+        if stale:
+            pairs = sum(len(prior.contributors.get(s, ())) for s in set(stale))
+            logger.info(
+                "graph update: %d fields' priors to fuse again (%d keyframe fusions), %d waiting",
+                len(set(stale)), pairs, len(self._prior_stale),
+            )  # fmt: skip
 
     @property
     def prior_stale(self) -> int:

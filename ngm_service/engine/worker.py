@@ -8,8 +8,10 @@ Each turn of the loop does, in this order:
 3. one unit of the current slow query (a tile of a rendered view, a batch of mesh blocks;
    each sized to take about ``slow_unit_s``), unless training has not yet had its share of
    the time since the last unit (``slow_share``: while training runs, slow units get at most
-   that fraction of the worker's time); a slow query whose deadline passed, or whose caller
-   stopped waiting, is dropped between two units (its future fails with DeadlineExceeded);
+   that fraction of the worker's time, beyond their first ``slow_burst_s`` of work, during
+   which training steps wait for them but every ``max_train_gap_s``); a slow query whose
+   deadline passed, or whose caller stopped waiting, is dropped between two units (its
+   future fails with DeadlineExceeded);
 4. then one ingest command (keyframe, graph update, frame pose, save, reset), or else
 5. one training step, except within ``query_grace_s`` of the last query (so that a client's
    back-to-back queries do not each wait for a step; training still runs at least every
@@ -111,6 +113,8 @@ class Worker(LaneService, CommandExecution):
         self._slow_debt_s = 0.0  # slow-unit seconds not yet matched by training (time share)
         self._slow_work_s = 0.0  # seconds of work on the current slow job
         self._slow_units = 0
+        self._slow_blocked_s: float | None = None  # a slow job first waited for ingest then
+        self._slow_started = (0.0, 0.0, 0.0)  # its queue_s, refusion_s and start time
         self.spheres: Any = None
         """The map's field spheres as of the last ingest command (``Mapper.field_spheres_W``;
         read by any thread)."""
@@ -186,10 +190,14 @@ class Worker(LaneService, CommandExecution):
         busy = False if self.concurrent_queries else self._serve_fast()
         if busy:
             self.note_query()
-        repairing = self._upkeep_one()
+        # the prior's repair after a graph update waits, as training does, while a mesh or
+        # render a client waits for has its share of the worker
+        repairing = (self._slow is None or self._train_due()) and self._upkeep_one()
         busy |= repairing
         if self._slow is None or self._slow_due(train):
             busy |= self._slow_unit()
+        else:
+            busy |= self._drop_if_given_up()
         if self._lockstep is None and not self._training_overdue(train) and self._ingest_one():
             return True
         if repairing:  # the map matches the graph again before training goes on (~1 s)
@@ -199,6 +207,8 @@ class Worker(LaneService, CommandExecution):
             return True
         if not train or self._holding_for_queries():
             return busy
+        if self._slow is not None and not self._train_due():
+            return busy  # the mesh or render a client waits for goes on first
         return self._train_one() or busy
 
     def _upkeep_one(self) -> bool:

@@ -11,6 +11,7 @@ import logging
 import queue
 import time
 from contextlib import nullcontext
+from typing import Any
 
 from ngm_service.core.errors import DeadlineExceeded, NotReady
 from ngm_service.engine.commands import IngestKeyframe, SaveMap
@@ -49,9 +50,24 @@ class LaneService:
         to share the worker with (no data, lockstep without steps owed, draining). Training
         held back for a moment after a query (``query_grace_s``) still counts as training: the
         grace is not a gap for slow units to fill."""
-        if self._cfg.slow_share >= 1 or self._slow_debt_s <= 0:
+        if self._cfg.slow_share >= 1 or self._slow_debt_s <= 0 or self._in_burst():
             return True
         return not self._training_wanted(train)
+
+    def _in_burst(self) -> bool:
+        """The current slow query is within its first ``slow_burst_s`` of work."""
+        return self._slow is not None and self._slow_work_s < self._cfg.slow_burst_s
+
+    def _train_due(self) -> bool:
+        """During a mesh or render: a training step runs once training has waited
+        ``max_train_gap_s``, and after the query's first ``slow_burst_s`` of work also once
+        the slow units have had their share (``engine.slow_share``; 1: one unit and one step
+        per turn)."""
+        if self._training_overdue(True):
+            return True
+        if self._in_burst():
+            return False
+        return self._cfg.slow_share >= 1 or self._slow_debt_s > 0
 
     def _training_wanted(self, train: bool) -> bool:
         if not train or not self._has_data:
@@ -63,21 +79,28 @@ class LaneService:
         if self._slow is None or share >= 1:
             return
         credit = step_s * share / (1.0 - share)
-        self._slow_debt_s = max(-self._cfg.slow_unit_s, self._slow_debt_s - credit)
+        # bank at most one step's credit (or one unit): slow units catch up on the last step
+        # only, not on a stretch of training before the request came
+        bound = max(credit, self._cfg.slow_unit_s)
+        self._slow_debt_s = max(-bound, self._slow_debt_s - credit)
 
     def _slow_unit(self) -> bool:
         if self._slow is None:
             self._slow_debt_s = 0.0
-            if self._lanes.ingest.qsize() or getattr(self.mapper, "prior_stale", 0):
+            repairing = self._cfg.slow_waits_for_repair and getattr(self.mapper, "prior_stale", 0)
+            if self._lanes.ingest.qsize() or repairing:
                 # read your writes: a mesh or render starts once the keyframes and graph
                 # updates acknowledged before it are in the map (ingest drains in ~0.1 s
-                # each), and the priors a graph update left stale are fused again (~20 ms each)
+                # each); the priors a graph update left stale are fused again meanwhile
+                if self._slow_blocked_s is None and self._lanes.slow.qsize():
+                    self._slow_blocked_s = time.perf_counter()
                 return False
             try:
                 cmd = self._lanes.slow.get_nowait()
             except queue.Empty:
                 return False
             if not self._start(cmd):
+                self._slow_blocked_s = None
                 return True
             try:  # checked at submit already; the map may have grown since
                 self.refresh_spheres()
@@ -90,14 +113,10 @@ class LaneService:
             )
             self._slow = (cmd, job)
             self._slow_work_s, self._slow_units = 0.0, 0
+            self._slow_started = _started(cmd, self._slow_blocked_s)
+            self._slow_blocked_s = None
         cmd, job = self._slow
-        if cmd.given_up():  # its deadline passed, or its caller stopped waiting: drop it
-            self._abort_slow(
-                DeadlineExceeded(
-                    f"deadline passed after {self._slow_units} units of work "
-                    f"({self._slow_work_s:.1f} s): the query was cancelled"
-                )
-            )
+        if self._drop_if_given_up():  # its deadline passed, or its caller stopped waiting
             return True
         try:
             with self.map_lock.write():
@@ -106,16 +125,31 @@ class LaneService:
                     next(job)
                 finally:
                     spent = time.perf_counter() - t0
-                    self._slow_debt_s += spent
+                    if not self._in_burst():  # the burst's work is not paid back by training
+                        self._slow_debt_s += spent
                     self._slow_work_s += spent
                     self._slow_units += 1
         except StopIteration as done:
             self._slow = None
             self.version = self.mapper.map_version
+            _add_timings(done.value, self._slow_started, self._slow_work_s)
             cmd.future.set_result(done.value)
         except Exception as exc:
             self._slow = None
             self._fail(cmd, exc)
+        return True
+
+    def _drop_if_given_up(self) -> bool:
+        """Drop the slow query in progress now if nobody waits for it any more (checked every
+        turn, also while it waits for its share)."""
+        if self._slow is None or not self._slow[0].given_up():
+            return False
+        self._abort_slow(
+            DeadlineExceeded(
+                f"deadline passed after {self._slow_units} units of work "
+                f"({self._slow_work_s:.1f} s): the query was cancelled"
+            )
+        )
         return True
 
     def _abort_slow(self, exc: Exception) -> None:
@@ -170,3 +204,23 @@ class LaneService:
         self._lockstep_step()
         self._maybe_training_event(now)
         return True
+
+
+def _started(cmd: Any, blocked_s: float | None) -> tuple[float, float, float]:
+    """``(queue_s, refusion_s, start time)`` of a slow command starting now: its time in the
+    lane, split at the moment it first waited for ingest or prior re-fusion to finish."""
+    now = time.perf_counter()
+    waited = 0.0 if blocked_s is None else max(0.0, now - max(blocked_s, cmd.created_s))
+    return max(0.0, now - cmd.created_s - waited), waited, now
+
+
+def _add_timings(result: Any, started: tuple[float, float, float], work_s: float) -> None:
+    """The engine's part of a mesh's ``timings``: queue, re-fusion and the other work that
+    ran between its units."""
+    timings = getattr(result, "timings", None)
+    if timings is None:
+        return
+    queue_s, refusion_s, t0 = started
+    timings["queue_s"] = queue_s
+    timings["refusion_s"] = refusion_s
+    timings["other_work_s"] = max(0.0, time.perf_counter() - t0 - work_s)

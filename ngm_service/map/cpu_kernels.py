@@ -116,7 +116,7 @@ def _compile() -> None:
         _run_tiny_prior(npk, nsf)
         kernels = (
             nk.permuto_blend, nk.knn_brute, npk.fuse, npk.prior_volumes, npk.prior_gradient,
-            npk.prior_sample, nsf.mark_surface_cells,
+            npk.prior_sample, npk.depth_tiles, nsf.mark_surface_cells,
         )  # fmt: skip
         for kernel in kernels:
             kernel.disable_compile()  # other signatures raise instead of compiling
@@ -178,6 +178,7 @@ def _run_tiny_prior(npk: ModuleType, nsf: ModuleType) -> None:
         np.zeros(1, np.int64), np.zeros((1, 3), f32), n, tsdf, w, rgb, cw, True,
         np.zeros(1, f32), np.zeros((1, 3), f32), np.zeros(1, f32),
     )  # fmt: skip
+    npk.depth_tiles(np.zeros((1, 1), f32), f32(0.1), f32(10.0), 8, np.zeros((1, 1), f32))
 
 
 def _arg(a: np.ndarray, dtype: type) -> np.ndarray:
@@ -279,9 +280,11 @@ def blend_points(
     cfg: Any,
     with_net: bool = True,
     coherent: bool = False,
+    with_color: bool = True,
 ) -> tuple[np.ndarray, np.ndarray] | None:
     """Blended raw ``(r, g, b, s)`` and the observed mask at points, or None where the torch
-    path serves (not :func:`applies`, or inputs the kernel must not read).
+    path serves (not :func:`applies`, or inputs the kernel must not read). Without
+    ``with_color`` the prior's colour is not read (the colour out is then meaningless).
 
     Args:
         bank: The field bank.
@@ -310,7 +313,7 @@ def blend_points(
         np.float32(cfg.distance_factor), np.float32(cfg.skip_weight),
         int(bank.encoding.table_size), _primes(bank),
     )  # fmt: skip
-    prior = _prior_arrays(bank, with_net)
+    prior = _prior_arrays(bank, with_net, with_color)
     args = (_arg(p_W, np.float32), ids, dist, *_bank_arrays(bank), *scalars, *prior)
     if not run_kernel("query kernel", nk.permuto_blend, *args, out, observed):
         return None
@@ -323,17 +326,19 @@ def _no_prior() -> tuple[Any, ...]:
     return np.zeros(1, np.int16), one, one, one, 2, False, False, True
 
 
-def _prior_arrays(bank: Any, with_net: bool = True) -> tuple[Any, ...]:
-    """Flat zero-copy views of the bank's prior grids (``map.prior``) for the query kernel."""
+def _prior_arrays(bank: Any, with_net: bool = True, with_color: bool = True) -> tuple[Any, ...]:
+    """Flat zero-copy views of the bank's prior grids (``map.prior``) for the query kernel
+    (its colour only ``with_color``: an SDF query does not read it)."""
     prior = getattr(bank, "prior", None)
     if prior is None:
         return _no_prior()
     flat = [t.numpy().reshape(-1) for t in (prior.tsdf, prior.weight)]
-    if prior.color:
+    color = bool(prior.color and with_color)
+    if color:
         flat += [prior.rgb.numpy().reshape(-1), prior.color_weight.numpy().reshape(-1)]
     else:
         flat += [np.zeros(1, np.uint8), np.zeros(1, np.uint8)]
-    return (*flat, int(prior.n), True, bool(prior.color), with_net)
+    return (*flat, int(prior.n), True, color, with_net)
 
 
 def _slots(bank: Any) -> int:

@@ -264,11 +264,18 @@ class FieldBank:
         return self.forward(field_ids, p_W, compile_new_shapes=compile_new_shapes)
 
     def infer_pairs(
-        self, field: Tensor, p_W: Tensor, *, compile_new_shapes: bool = False
+        self,
+        field: Tensor,
+        p_W: Tensor,
+        *,
+        compile_new_shapes: bool = False,
+        prior: Tensor | None = None,
     ) -> Tensor:
         """``[P, 4]`` raw outputs of field ``field[i]`` at ``p_W[i]`` (no padding, no autograd;
-        see ``map.pair_inference``)."""
-        return pair_inference.infer_pairs(self, field, p_W, allow_new=compile_new_shapes)
+        see ``map.pair_inference``; ``prior``: the prior there, read already)."""
+        return pair_inference.infer_pairs(
+            self, field, p_W, allow_new=compile_new_shapes, prior=prior
+        )
 
     def warm_up_pairs(self, wait: bool = False) -> None:
         """Compile (when enabled) :meth:`infer_pairs` for its fixed bucket sizes."""

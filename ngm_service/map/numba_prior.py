@@ -21,7 +21,7 @@ from numba import njit, prange
 from ngm_service.map.numba_prior_blend import prior_at, prior_gradient, prior_sample, prior_volumes
 from ngm_service.map.prior import TSDF_SCALE
 
-__all__ = ["fuse", "prior_at", "prior_gradient", "prior_sample", "prior_volumes"]
+__all__ = ["depth_tiles", "fuse", "prior_at", "prior_gradient", "prior_sample", "prior_volumes"]
 
 _F32 = np.float32
 _SCALE = _F32(TSDF_SCALE)
@@ -154,3 +154,22 @@ def fuse(tsdf, weight, rgb, cweight, slots, T_C_F, intr, depth, image, tiles_max
                     )  # fmt: skip
                     hits += 1
         counts[item] = hits
+
+
+@njit(parallel=True, nogil=True, boundscheck=False, cache=True)
+def depth_tiles(depth, dmin, dmax, tile, out):
+    """Deepest valid depth (``dmin < d <= dmax``, else 0) of each ``tile`` x ``tile`` pixel
+    tile: ``out`` float32 ``[ceil(H / tile), ceil(W / tile)]``, written (the fusion kernel's
+    culling input; as numpy ops 1.8 ms for a 640x360 image)."""
+    H, W = depth.shape
+    for tv in prange(out.shape[0]):
+        for tu in range(out.shape[1]):
+            out[tv, tu] = 0.0
+        for v in range(tv * tile, min(H, (tv + 1) * tile)):
+            for tu in range(out.shape[1]):
+                m = out[tv, tu]
+                for u in range(tu * tile, min(W, (tu + 1) * tile)):
+                    d = depth[v, u]
+                    if d > dmin and d <= dmax and d > m:
+                        m = d
+                out[tv, tu] = m

@@ -165,13 +165,20 @@ def mlp_pairs(bank: FieldBank, field_sorted: Tensor, feat: Tensor, n_fields: int
 
 
 def pair_outputs(
-    bank: FieldBank, field: Tensor, p_W: Tensor, allow_new: bool = False
-) -> tuple[Tensor, Tensor]:
-    """Raw outputs ``[P, 4]`` and the prior's coverage ``[P]`` (ones without prior) of field
-    ``field[i]`` at ``p_W[i]``, differentiable in ``p_W`` (the eager encoding then runs).
+    bank: FieldBank,
+    field: Tensor,
+    p_W: Tensor,
+    allow_new: bool = False,
+    prior: Tensor | None = None,
+) -> tuple[Tensor, Tensor | None]:
+    """Raw outputs ``[P, 4]`` and the prior's coverage ``[P]`` (ones without prior; None
+    when ``prior`` was given) of field ``field[i]`` at ``p_W[i]``, differentiable in ``p_W``
+    (the eager encoding then runs).
 
     Same as :func:`infer_pairs` (which calls it without autograd); the SDF gradient uses it
-    to differentiate the blend without padding the encoding.
+    to differentiate the blend without padding the encoding. ``prior``: the prior's
+    ``(r, g, b, s)`` at the pairs, read already (:func:`prior_values`), added instead of
+    reading it again.
     """
     if field.shape[0] == 0:
         return p_W.new_zeros((0, 4)), p_W.new_zeros(0)
@@ -183,12 +190,21 @@ def pair_outputs(
     out = raw.new_empty(raw.shape).index_copy(0, order, raw)
     if bank.prior is None:
         return out, out.new_ones(out.shape[0])
+    if prior is not None:
+        return out + on(prior, out.device, out.dtype), None
     s, rgb, cov = bank.prior.sample(field, unit_cube_pairs(bank, field, p_W))
     return out + torch.cat([rgb, s[:, None]], dim=1), cov
 
 
 @torch.no_grad()
-def infer_pairs(bank: FieldBank, field: Tensor, p_W: Tensor, *, allow_new: bool = False) -> Tensor:
+def infer_pairs(
+    bank: FieldBank,
+    field: Tensor,
+    p_W: Tensor,
+    *,
+    allow_new: bool = False,
+    prior: Tensor | None = None,
+) -> Tensor:
     """Raw outputs ``(r, g, b, s)`` of field ``field[i]`` at ``p_W[i]`` for P pairs.
 
     Args:
@@ -196,11 +212,12 @@ def infer_pairs(bank: FieldBank, field: Tensor, p_W: Tensor, *, allow_new: bool 
         field: int64 ``[P]`` field ids (any order; alive fields).
         p_W: ``[P, 3]`` world points.
         allow_new: May start a (background) compile for a bucket shape not compiled yet.
+        prior: ``[P, 4]`` the prior at the pairs, read already (:func:`prior_values`).
 
     Returns:
         ``[P, 4]`` in the order of the pairs.
     """
-    return pair_outputs(bank, field, p_W, allow_new)[0]
+    return pair_outputs(bank, field, p_W, allow_new, prior)[0]
 
 
 def unit_cube_pairs(bank: FieldBank, field: Tensor, p_W: Tensor) -> Tensor:
@@ -210,13 +227,15 @@ def unit_cube_pairs(bank: FieldBank, field: Tensor, p_W: Tensor) -> Tensor:
     return p_F * (0.5 / bank.radius_m) + 0.5
 
 
-def prior_coverage(bank: FieldBank, field: Tensor, p_W: Tensor) -> Tensor:
-    """``[P]`` coverage of field ``field[i]``'s prior at ``p_W[i]`` (ones without prior)."""
-    if getattr(bank, "prior", None) is None or field.shape[0] == 0:
-        return p_W.new_ones(field.shape[0])
+def prior_values(
+    bank: FieldBank, field: Tensor, p_W: Tensor, with_color: bool = True
+) -> tuple[Tensor, Tensor]:
+    """The prior of field ``field[i]`` at ``p_W[i]``: ``(r, g, b, s) [P, 4]`` and its
+    coverage ``[P]`` (``with_color=False``: the colour is not read, left at no data)."""
     field = on(field, bank.device, torch.long)
     u = unit_cube_pairs(bank, field, on(p_W, bank.device, torch.float32))
-    return bank.prior.sample(field, u, with_color=False)[2]
+    s, rgb, cov = bank.prior.sample(field, u, with_color=with_color)
+    return torch.cat([rgb, s[:, None]], dim=1), cov
 
 
 def warm_up_pairs(bank: FieldBank, wait: bool) -> None:

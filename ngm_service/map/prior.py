@@ -32,6 +32,9 @@ NO_DATA_S = 1.0
 """Prior s where no corner was observed (free space, as outside every field)."""
 NO_DATA_RGB = 0.5
 """Prior colour where no corner has colour."""
+KERNEL_ON = frozenset({"cpu"})
+"""Device types whose reads without autograd go to the numba kernel once it is compiled
+(``cpu_kernels.prior_sample``); the host-sync tests count the torch path of the others."""
 
 
 def grid_points(radius_m: float, voxel_size_m: float) -> int:
@@ -139,7 +142,7 @@ class FieldPrior:
             ``s [P]`` (``NO_DATA_S`` where uncovered), ``rgb [P, 3]`` in [0, 1]
             (``NO_DATA_RGB`` where no colour) and ``coverage [P]`` in [0, 1].
         """
-        if self.device.type == "cpu" and not u.requires_grad and u.dtype == torch.float32:
+        if self.device.type in KERNEL_ON and not u.requires_grad and u.dtype == torch.float32:
             done = cpu_kernels.prior_sample(self, field, u, with_color)
             if done is not None:
                 return done

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import logging
 import math
+from typing import Any
 
 import numpy as np
 import torch
@@ -140,7 +141,7 @@ def _fuse_numba(
         np.array([intr.fx, intr.fy, intr.cx, intr.cy], f32),
         depth,
         image,
-        *_depth_tiles(depth, depth_range_m),
+        *_depth_tiles(depth, depth_range_m, numba_prior),
         n,
         f32(prior.spacing_m),
         f32(prior.radius_m),
@@ -158,10 +159,17 @@ _TILE = 8
 """Pixels per edge of the depth tiles the fusion kernel culls blocks with."""
 
 
-def _depth_tiles(depth: np.ndarray, depth_range_m: tuple[float, float]) -> tuple[np.ndarray, int]:
+def _depth_tiles(
+    depth: np.ndarray, depth_range_m: tuple[float, float], kernels: Any = None
+) -> tuple[np.ndarray, int]:
     """float32 ``[ceil(H / 8), ceil(W / 8)]`` deepest valid depth of each 8 x 8 tile (0: none),
-    and the tile size."""
+    and the tile size (by the numba kernel of ``kernels``, ``map.numba_prior``, when given)."""
     H, W = depth.shape
+    if kernels is not None:
+        out = np.empty((-(-H // _TILE), -(-W // _TILE)), np.float32)
+        lo, hi = (np.float32(v) for v in depth_range_m)
+        kernels.depth_tiles(np.ascontiguousarray(depth, np.float32), lo, hi, _TILE, out)
+        return out, _TILE
     valid = (depth > depth_range_m[0]) & (depth <= depth_range_m[1])
     d = np.zeros((-(-H // _TILE) * _TILE, -(-W // _TILE) * _TILE), np.float32)
     d[:H, :W] = np.where(valid, depth, 0.0)

@@ -28,8 +28,8 @@ from ngm_service.map import cpu_kernels
 from ngm_service.map.neighbours import FieldIndex
 from ngm_service.map.pair_inference import (
     max_rows,
-    prior_coverage,
     prior_pairs,
+    prior_values,
     row_layout,
     row_length,
 )
@@ -74,6 +74,8 @@ class Pairs:
         observed: bool [n] points inside at least one field.
         p_W: [P, 3] where to evaluate each pair: its point, or its field's centre for padding.
         kept: bool [P] the pair is not padding.
+        prior: [P, 4] the prior's ``(r, g, b, s)`` of each pair, read with its coverage for
+            the weights (a bank with a prior; the network's residual is added to it), or None.
     """
 
     point: torch.Tensor
@@ -82,6 +84,7 @@ class Pairs:
     observed: torch.Tensor
     p_W: torch.Tensor
     kept: torch.Tensor
+    prior: torch.Tensor | None = None
 
 
 def skip_distance_m(cfg: QueryConfig) -> float:
@@ -94,7 +97,9 @@ def search_radius_m(bank: Any, cfg: QueryConfig) -> float:
     return float(bank.radius_m) + skip_distance_m(cfg)
 
 
-def find_pairs(bank: Any, index: FieldIndex, p_W: torch.Tensor, cfg: QueryConfig) -> Pairs:
+def find_pairs(
+    bank: Any, index: FieldIndex, p_W: torch.Tensor, cfg: QueryConfig, with_color: bool = True
+) -> Pairs:
     """Neighbour search and blending weights (no autograd), on the points' device.
 
     Nothing is read back where the device is not in :data:`COUNT_PAIRS_ON`: the pairs keep
@@ -106,6 +111,7 @@ def find_pairs(bank: Any, index: FieldIndex, p_W: torch.Tensor, cfg: QueryConfig
         index: Index of the fields to blend.
         p_W: [n, 3] points, world frame, on the bank's device.
         cfg: Query settings.
+        with_color: The prior's colour is wanted too (else it is not read).
 
     Returns:
         The pairs to evaluate.
@@ -118,8 +124,11 @@ def find_pairs(bank: Any, index: FieldIndex, p_W: torch.Tensor, cfg: QueryConfig
     gap = torch.where(observed[:, None], dist - dist[:, :1], torch.inf)
     weight = torch.exp(-cfg.distance_factor * gap)  # softmax up to the common factor
     fill, fill_W = index.first_field()
+    prior = None
     if getattr(bank, "prior", None) is not None:
-        weight, observed = _weigh_by_coverage(bank, p_W, ids, weight, observed, fill)
+        weight, observed, prior = _weigh_by_coverage(
+            bank, p_W, ids, weight, observed, fill, with_color
+        )
     weight = weight / weight.sum(1, keepdim=True).clamp_min(1e-30)
     weight = torch.where((weight < cfg.skip_weight) | (ids < 0), 0.0, weight)
     weight = (weight / weight.sum(1, keepdim=True).clamp_min(1e-30)).reshape(-1)
@@ -131,7 +140,8 @@ def find_pairs(bank: Any, index: FieldIndex, p_W: torch.Tensor, cfg: QueryConfig
     field = torch.where(kept, ids.reshape(-1)[order], fill)
     point = order // k
     pair_W = torch.where(kept[:, None], p_W[point], fill_W)
-    return Pairs(point, field, weight[order], observed, pair_W, kept)
+    pair_prior = None if prior is None else prior.index_select(0, order)
+    return Pairs(point, field, weight[order], observed, pair_W, kept, pair_prior)
 
 
 COUNT_PAIRS_ON = frozenset({"cpu"})
@@ -162,16 +172,21 @@ def _weigh_by_coverage(
     weight: torch.Tensor,
     observed: torch.Tensor,
     fill: torch.Tensor,
-) -> tuple[torch.Tensor, torch.Tensor]:
+    with_color: bool,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Blending weights times each field's prior coverage at the point (a field that has not
     seen a point does not vote there); a point no field has seen is unobserved. Every
-    neighbour is sampled (a fixed shape); those without weight under a valid field id."""
+    neighbour is sampled (a fixed shape); those without weight under a valid field id. The
+    same read gives the prior's values ``[n * k, 4]`` (``(r, g, b, s)``), which the network's
+    residual is added to: the prior is read once per pair."""
     n, k = ids.shape
     use = (weight > 0) & (ids >= 0) & observed[:, None]
     field = torch.where(use, ids, fill).reshape(-1)
-    cov = prior_coverage(bank, field, p_W[:, None, :].expand(n, k, 3).reshape(-1, 3))
+    prior, cov = prior_values(
+        bank, field, p_W[:, None, :].expand(n, k, 3).reshape(-1, 3), with_color
+    )
     out = torch.where(use, weight * cov.reshape(n, k), 0.0)
-    return out, observed & (out.sum(1) > 0)
+    return out, observed & (out.sum(1) > 0), prior
 
 
 def _rows_per_call(n: int, max_points_per_call: int) -> int:
@@ -249,7 +264,9 @@ def _blend_kernel(
         return None  # (before the neighbour search, which the torch path would repeat)
     pts = p_W.numpy()
     ids, dist = index.knn(pts, cfg.knn, max_distance_m=search_radius_m(bank, cfg))
-    done = cpu_kernels.blend_points(bank, pts, ids.numpy(), dist.numpy(), cfg, with_net, coherent)
+    done = cpu_kernels.blend_points(
+        bank, pts, ids.numpy(), dist.numpy(), cfg, with_net, coherent, with_color
+    )
     if done is None:
         return None
     out = torch.from_numpy(done[0])
@@ -290,9 +307,13 @@ def blend(
             chunk = p_W[start : start + cfg.chunk_points]
             part = _blend_kernel(bank, index, chunk, cfg, with_color, prior_only, coherent)
             if part is None:
-                pairs = find_pairs(bank, index, chunk, cfg)
+                pairs = find_pairs(bank, index, chunk, cfg, with_color)
                 if prior_only:
-                    vals = prior_pairs(bank, pairs.field, pairs.p_W)
+                    vals = pairs.prior
+                    if vals is None:
+                        vals = prior_pairs(bank, pairs.field, pairs.p_W)
+                elif pairs.prior is not None:
+                    vals = bank.infer_pairs(pairs.field, pairs.p_W, prior=pairs.prior)
                 else:
                     vals = bank.infer_pairs(pairs.field, pairs.p_W)
                 part = blend_pairs(chunk.shape[0], pairs, vals, pairs.weight, with_color)

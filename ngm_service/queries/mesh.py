@@ -41,6 +41,24 @@ class MeshStats:
     surface_blocks: int = 0
     coarse_points: int = 0
     fine_points: int = 0
+    setup_s: float = 0.0
+    """Candidate blocks and the cache check."""
+    evaluate_s: float = 0.0
+    """Field evaluation: the prior's or the blend's volumes, the vertices' refinement and
+    colours."""
+    march_s: float = 0.0
+    """Marching cubes."""
+    weld_s: float = 0.0
+    """Welding the blocks (and cropping)."""
+
+    def timings(self) -> dict[str, float]:
+        """The stage times, seconds."""
+        return {
+            "setup_s": self.setup_s,
+            "evaluate_s": self.evaluate_s,
+            "march_s": self.march_s,
+            "weld_s": self.weld_s,
+        }
 
 
 @dataclass
@@ -156,6 +174,7 @@ def extract_mesh_steps(
     todo = _blocks_to_compute(cache, dirty, grid, blocks, centers, bank, cfg, box, seen_fn)
     stats = MeshStats(candidate_blocks=len(blocks), computed_blocks=int(todo.sum()))
     stats.reused_blocks = stats.candidate_blocks - stats.computed_blocks
+    stats.setup_s = time.perf_counter() - t0
     keys = [tuple(int(v) for v in b) for b in blocks]
     kept = {k: cache.blocks[k] for k, t in zip(keys, todo, strict=True) if not t}
     compute = blocks[todo]
@@ -181,16 +200,19 @@ def extract_mesh_steps(
         if start < len(compute) or (unit_s is not None and len(compute)):
             yield
     cache.blocks, cache.centers_W, cache.last_stats = kept, centers, stats
+    t_weld = time.perf_counter()
     verts_idx, faces, colors, offsets_m = weld([kept[k] for k in keys])
     vertices_W = verts_idx * voxel + offsets_m
     if box is not None:
         vertices_W, faces, colors = crop(vertices_W, faces, colors, box)
     stats.surface_blocks = sum(1 for k in keys if len(kept[k].faces))
+    stats.weld_s = time.perf_counter() - t_weld
     return MeshResult(
         vertices_W=vertices_W.astype(np.float32),
         faces=faces.astype(np.int32),
         colors=colors,
         extract_s=time.perf_counter() - t0,
+        timings=stats.timings(),
     )
 
 
@@ -296,14 +318,19 @@ def _compute_blocks(
     if len(blocks) == 0:
         return out
     volumes = None
+    t0 = time.perf_counter()
     if prior_first:
         masks, sub = cells if cells is not None else (None, None)
         volumes = prior_block_volumes(bank, index, cfg, grid, blocks, masks, sub)
     if volumes is not None:  # the prior on the whole lattice is cheaper than a coarse pass
         stats.fine_points += volumes.size
+        t1 = time.perf_counter()
         for b, volume in zip(blocks, volumes, strict=True):
             out[tuple(int(v) for v in b)] = march(volume, b, grid)
+        t2 = time.perf_counter()
         finish_blocks(bank, index, cfg, grid, out, seen_fn, prior_first)
+        stats.evaluate_s += (t1 - t0) + (time.perf_counter() - t2)
+        stats.march_s += t2 - t1
         return out
     nc3 = grid.coarse_per_block + 3
     if grid.factor > 1:
@@ -330,12 +357,16 @@ def _compute_blocks(
         stats.fine_points += len(fsdf)
         fvals = fsdf[finv]
     start = 0
+    t1 = time.perf_counter()
     for b, (volume, local) in zip(blocks, plans, strict=True):
         vals = fvals[start : start + len(local)]
         start += len(local)
         volume[local[:, 0], local[:, 1], local[:, 2]] = vals
         out[tuple(int(v) for v in b)] = march(volume, b, grid)
+    t2 = time.perf_counter()
     finish_blocks(bank, index, cfg, grid, out, seen_fn, prior_first)
+    stats.evaluate_s += (t1 - t0) + (time.perf_counter() - t2)
+    stats.march_s += t2 - t1
     return out
 
 

@@ -18,6 +18,7 @@ import torch
 
 from ngm_service.core.geometry import backproject_depth
 from ngm_service.core.types import Intrinsics, Keyframe
+from ngm_service.map import cpu_kernels
 from ngm_service.map.anchoring import Anchors
 from ngm_service.map.config import EncodingConfig, MapConfig
 from ngm_service.map.field_bank import FieldBank
@@ -178,6 +179,8 @@ def measure_step_throughput(
     """
     device = torch.device(device)
     calibration = machine_calibration() if device.type == "cpu" else {}
+    if device.type == "cpu":  # as a service's Mapper does: the prior's numba read
+        cpu_kernels.prepare()
     map_cfg = map_cfg or MapConfig()
     train_cfg = train_cfg or TrainingConfig(fields_per_step=8, rays_per_field=512)
     sync = torch.cuda.synchronize if device.type == "cuda" else (lambda: None)

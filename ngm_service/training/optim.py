@@ -19,6 +19,12 @@ def leaf_params(bank: FieldBank, field_ids: Tensor) -> dict[str, Tensor]:
     return {k: v.requires_grad_() for k, v in bank.gather_params(field_ids).items()}
 
 
+PICK_ROWS_ON = frozenset({"cpu"})
+"""Device types on which a step picks its valid rows out (a read of the mask, free on the
+CPU) and updates only those; elsewhere every row is updated and the invalid ones written back
+as they were (no host round trip; on CPU that costs ~3 ms a step in copies)."""
+
+
 class MaskedAdam:
     """Adam on gathered rows with per-field step counts.
 
@@ -61,9 +67,10 @@ class MaskedAdam:
             valid: Optional ``[B]`` bool rows to update; the others are written back with
                 their old values bit for bit (a mask, not an index: no host round trip).
             distinct: ``field_ids`` are distinct. When False (a bank with fewer slots than
-                rows), the valid rows are picked out first (data-dependent, a host sync).
+                rows), or on a device of ``PICK_ROWS_ON``, the valid rows are picked out
+                first (data-dependent, a host sync).
         """
-        if valid is not None and not distinct:
+        if valid is not None and (not distinct or field_ids.device.type in PICK_ROWS_ON):
             field_ids, leaves, valid = _valid_rows(field_ids, leaves, valid)
         done = bank.iterations.index_select(0, field_ids)
         steps = done + 1 if valid is None else done + valid.to(done.dtype)

@@ -127,6 +127,7 @@ def mesh_to_wire(res: MeshResult, fmt: str, data: bytes | None, map_version: int
         num_faces=len(res.faces),
         map_version=map_version,
         extract_s=max(0.0, float(res.extract_s)),
+        timings={k: max(0.0, float(v)) for k, v in res.timings.items()},
     )
 
 

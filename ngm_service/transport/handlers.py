@@ -139,7 +139,9 @@ class Handlers:
         timeout_s = self.info.slow_timeout_s
         cmd = ExtractMesh(voxel_size_m, bounds, deadline_s=self._deadline(timeout_s))
         result = self.engine.call(cmd, timeout_s)
+        t0 = time.perf_counter()
         data = None if msg.format == "arrays" else self.engine.encode_mesh(result, msg.format)
+        result.timings["encode_s"] = time.perf_counter() - t0
         return encode(convert.mesh_to_wire(result, msg.format, data, self.engine.map_version))
 
     def render(self, payload: bytes) -> bytes:

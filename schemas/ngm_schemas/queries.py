@@ -140,6 +140,15 @@ class MeshReply(WireMessage):
     extract_s: NonNegFloat
     """Extraction time, seconds."""
 
+    timings: dict[Annotated[str, Field(max_length=32)], NonNegFloat] = Field(
+        default={}, max_length=16
+    )
+    """Where the service spent the request's time, seconds: ``queue_s`` (waiting for the
+    worker), ``refusion_s`` (waiting for keyframes and prior re-fusions sent before it),
+    ``setup_s``, ``evaluate_s`` (fields), ``march_s`` (marching cubes), ``weld_s``,
+    ``other_work_s`` (training and ingest between its units) and ``encode_s`` (PLY/GLB).
+    The round trip less their sum is the transfer."""
+
     @model_validator(mode="after")
     def _check_payload(self) -> MeshReply:
         if self.format != "arrays":

@@ -1,6 +1,7 @@
 """The scheduling that keeps one request from stalling the map, with stand-in mappers.
 
-Mesh and render units share the worker with training (``engine.slow_share``), a slow query
+Mesh and render units get the worker for their first seconds of work (``engine.slow_burst_s``:
+a client waits for them) and then share it with training (``engine.slow_share``), a slow query
 is dropped between units once its deadline passed or its caller gave up, the cost bound refuses
 a render before it is queued, and a big SDF query is answered in chunks with the small queries
 that arrive meanwhile first (the real-service measurements are in tests/hardening/test_stall.py
@@ -57,18 +58,37 @@ def _worker(mapper: SchedulingFakeMapper, cfg: EngineConfig) -> tuple[Worker, La
     return Worker(mapper, lanes, cfg, iterations_per_frame=1), lanes
 
 
-def test_stall_render_units_get_at_most_their_share_of_the_worker() -> None:
+def _render_share(cfg: EngineConfig, rows: int) -> float:
+    """Share of the worker a render of ``rows`` rows (8-row tiles of 30 ms) got while it ran,
+    against training steps of 10 ms."""
     mapper = _TimedMapper(tile_s=0.03, step_s=0.01)
-    worker, lanes = _worker(mapper, EngineConfig(query_grace_s=0.0, render_chunk_pixels=256))
+    worker, lanes = _worker(mapper, cfg)
     lanes.ingest.put(IngestKeyframe(_kf(0)))
     worker.turn()
-    big = Intrinsics(100.0, 100.0, 15.5, 11.5, 32, 240)  # 30 tiles of 8 rows
-    lanes.slow.put(RenderView(np.eye(4), big))
-    for _ in range(120):
+    cmd = RenderView(np.eye(4), Intrinsics(100.0, 100.0, 15.5, 11.5, 32, rows))
+    lanes.slow.put(cmd)
+    mapper.train_s = 0.0
+    for _ in range(2000):
         worker.turn()
-    share = mapper.render_s / (mapper.render_s + mapper.train_s)
-    assert 0.2 < share <= 0.38, share  # engine.slow_share 0.33: training keeps two thirds
-    assert worker.slow_in_progress  # still rendering: it was shared, not finished first
+        if cmd.future.done():
+            break
+    assert cmd.future.result(0).depth_m.shape == (rows, 32)
+    assert mapper.train_s > 0, "training never stops for a render"
+    return mapper.render_s / (mapper.render_s + mapper.train_s)
+
+
+def test_stall_render_units_beyond_the_burst_get_their_share_of_the_worker() -> None:
+    cfg = EngineConfig(query_grace_s=0.0, render_chunk_pixels=256, slow_burst_s=0.0)
+    got = _render_share(cfg, 240)  # 30 tiles
+    assert 0.23 < got <= 0.38, got  # engine.slow_share 0.33: training keeps two thirds
+
+
+def test_stall_a_render_a_client_waits_for_gets_the_worker_for_its_burst() -> None:
+    cfg = EngineConfig(query_grace_s=0.0, render_chunk_pixels=256, max_train_gap_s=0.1)
+    got = _render_share(cfg, 240)  # 0.9 s of tiles, within the 5 s burst
+    assert got >= 0.7, got  # training only every max_train_gap_s
+    long = EngineConfig(query_grace_s=0.0, render_chunk_pixels=256, slow_burst_s=0.3)
+    assert _render_share(long, 960) < 0.6, "after its burst a render shares the worker"
 
 
 def test_stall_without_training_a_render_runs_at_full_speed() -> None:

@@ -5,8 +5,10 @@ A real service (continuous training on six keyframes of the synthetic room) and 
 loopback Zenoh. A render or mesh beyond ``engine.max_render_cost`` / ``engine.max_mesh_cells``
 (a 2048x2048 render with normals, a 5 mm mesh of bounds +-1e6) is refused with INVALID_REQUEST
 naming the field, the cost and the limit, before anything runs. During the largest render and
-the largest mesh those bounds admit, training keeps >= 50 % of its rate without them (medians
-of 1 s windows, the same planner load in both phases) and another client's 1,000-point SDF
+the largest mesh those bounds admit, training keeps >= 50 % of its rate without them once their
+first ``BURST_S`` of work is done (a client waits for its mesh: it has the worker first, with a
+training step every ``max_train_gap_s`` still; medians of 1 s windows, the same planner load in
+both phases) and another client's 1,000-point SDF
 query keeps p50 <= 50 ms; the render or mesh still running at its deadline
 (``engine.slow_query_timeout_s``) answers TIMEOUT and the worker stops working on it.
 """
@@ -28,11 +30,14 @@ from tests.hardening.load_probe import Probe, build_map, p50_ms, rate_windows, w
 SLOW_TIMEOUT_S = 14.0
 """The service's deadline of mesh and render queries in these tests."""
 WINDOW_S = 1.0
+BURST_S = 2.0
+"""``engine.slow_burst_s`` here: the first seconds of work a mesh or render gets the worker
+for (a step every ``max_train_gap_s`` meanwhile); the share is measured after them."""
 
 
 @pytest.fixture
 def served(make_service, zrouter: str, frames: list[Any]):
-    svc = make_service(engine={"slow_query_timeout_s": SLOW_TIMEOUT_S})
+    svc = make_service(engine={"slow_query_timeout_s": SLOW_TIMEOUT_S, "slow_burst_s": BURST_S})
     client = NgmClient.connect(zrouter, timeout_s=30.0)
     client.wait_until_ready(60.0)
     build_map(client, frames, svc)
@@ -118,6 +123,7 @@ def _measure(svc: Any, planner: NgmClient, frame: Any, call: Callable[[], Any], 
         submitted = time.monotonic()
         caller.start()
         wait_for(lambda: svc.engine.slow_in_progress, 10.0, f"the {what} to start")
+        burst = rate_windows(iterations, int(BURST_S), WINDOW_S)  # it has the worker first
         t_busy, busy = time.monotonic(), []
         while len(busy) < 8 and time.monotonic() + WINDOW_S < submitted + SLOW_TIMEOUT_S - 0.5:
             rate = rate_windows(iterations, 1, WINDOW_S)[0]
@@ -133,7 +139,8 @@ def _measure(svc: Any, planner: NgmClient, frame: Any, call: Callable[[], Any], 
     dropped_s = time.monotonic() - answered
     idle_rate, busy_rate = float(np.median(idle)), float(np.median(busy)) if busy else 0.0
     print(
-        f"\n{what}: training {idle_rate:.1f} it/s idle, {busy_rate:.1f} it/s during "
+        f"\n{what}: training {idle_rate:.1f} it/s idle, {sum(burst):.0f} steps in its first "
+        f"{BURST_S:g} s, {busy_rate:.1f} it/s after "
         f"({busy_rate / max(idle_rate, 1e-9):.0%}, {len(busy)} windows); planner p50 "
         f"{p50_ms(idle_lat):.1f} ms idle, {p50_ms(busy_lat):.1f} ms during "
         f"({len(busy_lat)} queries, {len(probe.failures)} failed); {outcome['error']!r}, "
@@ -143,6 +150,7 @@ def _measure(svc: Any, planner: NgmClient, frame: Any, call: Callable[[], Any], 
         **outcome,
         "idle": idle_rate,
         "busy": busy_rate,
+        "burst_steps": round(sum(burst) * WINDOW_S),
         "windows": len(busy),
         "p50_ms": p50_ms(busy_lat),
         "queries": len(busy_lat),
@@ -155,5 +163,6 @@ def _check(m: dict[str, Any]) -> None:
     assert m["dropped_s"] < 3.0, m  # no work for a client that was answered TIMEOUT
     assert m["windows"] >= 3, "the slow query ended before it could be measured"
     assert m["busy"] >= 0.5 * m["idle"], m
+    assert m["burst_steps"] >= BURST_S - 1, m  # a step every max_train_gap_s (1 s) in the burst
     assert m["p50_ms"] <= 50.0, m
     assert m["queries"] >= 10 and not m["failures"], m

@@ -15,6 +15,7 @@ import torch
 from ngm_service.bench.sdf_speed import _observe_floor
 from ngm_service.core.host_sync import HostSyncCounter
 from ngm_service.core.types import Intrinsics, Keyframe
+from ngm_service.map import prior as prior_grids
 from ngm_service.map.config import EncodingConfig, MapConfig, PriorConfig
 from ngm_service.map.field_bank import FieldBank
 from ngm_service.map.neighbours import FieldIndex
@@ -28,8 +29,10 @@ ENCODING = EncodingConfig(levels=4, log2_table_size=8, compile="off")
 
 @pytest.fixture(autouse=True)
 def gpu_pair_policy(monkeypatch: pytest.MonkeyPatch) -> None:
-    """Pairs keep their fixed shape, as on a GPU (no count read back)."""
+    """Pairs keep their fixed shape, as on a GPU (no count read back), and the prior is read
+    by torch ops (on CPU a numba kernel reads it)."""
     monkeypatch.setattr(blend, "COUNT_PAIRS_ON", frozenset())
+    monkeypatch.setattr(prior_grids, "KERNEL_ON", frozenset())
 
 
 def _bank(prior: bool) -> FieldBank:

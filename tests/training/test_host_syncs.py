@@ -14,12 +14,22 @@ from boxroom import render_keyframes
 from ngm_service.core.host_sync import HostSyncCounter
 from ngm_service.core.types import GraphUpdate
 from ngm_service.engine.mapper import Mapper
+from ngm_service.map import prior
 from ngm_service.map.config import EncodingConfig, MapConfig
 from ngm_service.queries.config import QueryConfig
 from ngm_service.storage.config import StorageConfig
+from ngm_service.training import optim
 from ngm_service.training.config import TrainingConfig
 
 MAX_SYNCS_PER_STEP = 2
+
+
+@pytest.fixture(autouse=True)
+def gpu_row_policy(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Count the device path: the optimizer updates every row, as on a GPU (on CPU it picks
+    the valid rows out, ``optim.PICK_ROWS_ON``)."""
+    monkeypatch.setattr(optim, "PICK_ROWS_ON", frozenset())
+    monkeypatch.setattr(prior, "KERNEL_ON", frozenset())  # and reads the prior in torch
 
 
 @pytest.fixture(scope="module")
