@@ -4,7 +4,7 @@
 random centres (about nine in ten points fall inside a field, each blended from up to two), after
 ``Mapper.warm_up_queries(wait=True)``: the compiled query kernels are ready, as in a service
 that has been up for a minute. The fields are untrained: inference costs the same for any
-parameter values.
+parameter values (each counts one step: the query kernels skip a field that never trained).
 """
 
 from __future__ import annotations
@@ -46,6 +46,9 @@ def sdf_speed(
     ids = mapper.bank.add_fields(torch.from_numpy(centres), torch.zeros(fields, dtype=torch.long))
     if mapper.bank.prior is not None:
         _observe_floor(mapper.bank, ids, float(_BOX_M[2]) / 2)
+    # trained once: the query kernels skip the network of a field that never trained (its
+    # residual on the prior is zero), which a map in use has few of
+    mapper.bank.iterations[ids.to(mapper.bank.iterations.device)] = 1
     warmup_s = mapper.warm_up_queries(wait=True)
     rows = []
     for n in sizes:

@@ -49,12 +49,16 @@ class EngineConfig(BaseModel):
     only every ``max_train_gap_s``): a client waits for it, and a map's mesh is a few seconds
     of work (a 4-room apartment at 2 cm: ~4 s on a 2-core CPU; at 1/3 of the worker it took
     54.5 s). Beyond it, ``slow_share``: a huge render or mesh still cannot stall training."""
-    slow_waits_for_repair: bool = False
+    slow_waits_for_repair: bool = True
     """A mesh or render waits for the priors a graph update left stale to be fused again
-    (``map.prior_upkeep``: ~1.3 ms per field and contributing keyframe, seconds after a loop
-    closure). Off: it starts once the keyframes and graph updates before it are applied (the
-    map stands where the graph says at once) and the repair goes on between its units; the
-    blocks it repairs later are recomputed by the next mesh."""
+    (``map.prior_upkeep``: ~0.6 ms per field and contributing keyframe on a 2-core CPU; 200
+    fields after a 4-room loop closure, ~2 s). Off: it starts once the keyframes and graph
+    updates before it are applied and the repair goes on after it, but fields fused at drifted
+    relative poses make double surfaces meanwhile (F1 0.88 instead of 0.97 there)."""
+    repair_unit_s: float = Field(0.05, gt=0)
+    """Target duration of one batch of that repair (fields fused again together, sized from
+    the batches before; the map lock is held for a batch, so an SDF query waits at most about
+    this long for one)."""
     max_render_cost: int = Field(67_108_864, ge=1)
     """Largest render accepted, in pixel-samples: width x height x the samples of one ray
     (coarse surface search to the far plane, depth samples, normals: ``render_samples_per_ray``

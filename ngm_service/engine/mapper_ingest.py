@@ -19,7 +19,7 @@ from ngm_service.core.geometry import backproject_depth
 from ngm_service.core.types import GraphUpdate, Intrinsics, Keyframe
 from ngm_service.map.instantiation import add_planned_fields, plan_fields
 from ngm_service.map.prior_fusion import fuse_into_bank
-from ngm_service.map.prior_upkeep import StoredView, refuse_slot, stale_slots
+from ngm_service.map.prior_upkeep import StoredView, refuse_slots, stale_slots
 from ngm_service.training.trainer import observed_fields
 
 logger = logging.getLogger(__name__)
@@ -129,24 +129,26 @@ class MapIngest:
         return len(self._prior_stale)
 
     def maintain_prior(self, max_fields: int = 1) -> int:
-        """Fuse up to ``max_fields`` stale fields again from their contributors at the current
-        poses (``map.prior_upkeep``); returns how many were fused."""
-        done = 0
-        while self._prior_stale and done < max_fields:
+        """Fuse up to ``max_fields`` stale fields again, together, from their contributors at
+        the current poses (``map.prior_upkeep.refuse_slots``: each keyframe read once for all
+        of them); returns how many were fused."""
+        batch = []
+        while self._prior_stale and len(batch) < max_fields:
             slot = next(iter(self._prior_stale))
             del self._prior_stale[slot]
-            if not bool(self.bank.alive[slot]):
-                continue
-            cfg = self.map_cfg
-            with self._guard():
-                refuse_slot(
-                    self.bank.prior, slot, self.bank.T_W_F, self._stored_view,
-                    self.bank.truncation_m, (cfg.min_depth_m, cfg.max_depth_m),
-                )  # fmt: skip
-                self.mesh_cache.mark_dirty([slot])
-                self.map_version += 1
-            done += 1
-        return done
+            if bool(self.bank.alive[slot]):
+                batch.append(slot)
+        if not batch:
+            return 0
+        cfg = self.map_cfg
+        with self._guard():
+            refuse_slots(
+                self.bank.prior, batch, self.bank.T_W_F, self._stored_view,
+                self.bank.truncation_m, (cfg.min_depth_m, cfg.max_depth_m),
+            )  # fmt: skip
+            self.mesh_cache.mark_dirty(batch)
+            self.map_version += 1
+        return len(batch)
 
     def _stored_view(self, keyframe_id: int) -> StoredView | None:
         """A stored keyframe at its current pose, for re-fusion (None once removed)."""

@@ -113,6 +113,7 @@ class Worker(LaneService, CommandExecution):
         self._slow_debt_s = 0.0  # slow-unit seconds not yet matched by training (time share)
         self._slow_work_s = 0.0  # seconds of work on the current slow job
         self._slow_units = 0
+        self._repair_field_s = 0.02  # seconds of prior repair per field (running estimate)
         self._slow_blocked_s: float | None = None  # a slow job first waited for ingest then
         self._slow_started = (0.0, 0.0, 0.0)  # its queue_s, refusion_s and start time
         self.spheres: Any = None
@@ -212,15 +213,20 @@ class Worker(LaneService, CommandExecution):
         return self._train_one() or busy
 
     def _upkeep_one(self) -> bool:
-        """Fuse one field's prior again when a graph update left it stale (the map then
-        matches the graph within a few turns; see ``map.prior_upkeep``)."""
+        """Fuse a batch of fields' priors again (about ``engine.repair_unit_s`` of work) when
+        a graph update left them stale (``map.prior_upkeep``)."""
         maintain = getattr(self.mapper, "maintain_prior", None)
         if maintain is None or not getattr(self.mapper, "prior_stale", 0):
             return False
         own_guard = getattr(self.mapper, "write_guard", None) is not None
+        n = max(1, min(64, int(self._cfg.repair_unit_s / max(self._repair_field_s, 1e-4))))
         try:
             with nullcontext() if own_guard else self.map_lock.write():
-                maintain(1)
+                t0 = time.perf_counter()
+                done = maintain(n)
+                if done:  # the fields of the next batch: about repair_unit_s of work
+                    per = (time.perf_counter() - t0) / done
+                    self._repair_field_s = 0.5 * (self._repair_field_s + per)
         except Exception:  # the stale field stays as it is; the map keeps serving
             logger.exception("prior re-fusion failed")
         return True

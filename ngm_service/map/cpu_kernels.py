@@ -142,7 +142,8 @@ def _run_tiny(nk: ModuleType) -> None:
     nk.permuto_blend(
         p_W, ids, dist, T_W_F, np.zeros((cap, L, 3), f32), np.ones((L, 3), f32),
         np.zeros(cap * C * L * T, f32), np.zeros((cap, H, L * C), f32), np.zeros((cap, H), f32),
-        np.zeros((cap, 4, H), f32), np.zeros((cap, 4), f32), f32(1.0), f32(0.5), f32(10.0),
+        np.zeros((cap, 4, H), f32), np.zeros((cap, 4), f32), np.ones(cap, np.uint8),
+        f32(1.0), f32(0.5), f32(10.0),
         f32(1e-3), T, np.array([1, 2, 3], np.int64), *_no_prior(), np.zeros((1, 4), f32),
         np.zeros(1, np.bool_),
     )  # fmt: skip
@@ -314,7 +315,8 @@ def blend_points(
         int(bank.encoding.table_size), _primes(bank),
     )  # fmt: skip
     prior = _prior_arrays(bank, with_net, with_color)
-    args = (_arg(p_W, np.float32), ids, dist, *_bank_arrays(bank), *scalars, *prior)
+    arrays = (*_bank_arrays(bank), _residual(bank))
+    args = (_arg(p_W, np.float32), ids, dist, *arrays, *scalars, *prior)
     if not run_kernel("query kernel", nk.permuto_blend, *args, out, observed):
         return None
     return out, observed
@@ -341,9 +343,21 @@ def _prior_arrays(bank: Any, with_net: bool = True, with_color: bool = True) -> 
     return (*flat, int(prior.n), True, color, with_net)
 
 
+def _residual(bank: Any) -> np.ndarray:
+    """uint8 ``[cap]``: fields whose network the kernel evaluates. With the prior a field's
+    output layer starts at zero, so until its first step its residual is zero (at the end of
+    a live stream, a third of the fields or more) and is skipped; without it, all."""
+    if getattr(bank, "prior", None) is None:
+        return np.ones(int(bank.T_W_F.shape[0]), np.uint8)
+    return (bank.iterations > 0).numpy().astype(np.uint8)
+
+
 def _slots(bank: Any) -> int:
     """Rows that every per-slot array the kernel reads has."""
-    tensors = [bank.T_W_F, bank.shift, *(bank.params[k] for k in ("table", "w1", "b1", "w2", "b2"))]
+    tensors = [
+        bank.T_W_F, bank.shift, bank.iterations,
+        *(bank.params[k] for k in ("table", "w1", "b1", "w2", "b2")),
+    ]  # fmt: skip
     prior = getattr(bank, "prior", None)
     if prior is not None:
         tensors += [prior.tsdf, prior.weight] + (

@@ -173,7 +173,7 @@ def _unit_cube(p_W, n, T_W_F, f, inv_2r, u, k):
 
 
 @njit(parallel=True, nogil=True, boundscheck=False, cache=True)
-def permuto_blend(p_W, ids, dist, T_W_F, shift, sf, table, w1, b1, w2, b2,
+def permuto_blend(p_W, ids, dist, T_W_F, shift, sf, table, w1, b1, w2, b2, residual,
                   radius, inv_2r, xi, skip, table_size, primes,
                   ptsdf, pweight, prgb, pcweight, pn, use_prior, use_color, with_net,
                   out, observed):  # fmt: skip
@@ -185,6 +185,8 @@ def permuto_blend(p_W, ids, dist, T_W_F, shift, sf, table, w1, b1, w2, b2,
         T_W_F: float32 ``[cap, 4, 4]`` field poses; shift: float32 ``[cap, L, 3]``.
         sf: float32 ``[L, 3]`` lattice scale factors; table: float32 flat ``[cap, C, L, T]``.
         w1, b1, w2, b2: float32 per-field MLP weights (``FieldBank.params``).
+        residual: uint8 ``[cap]``: the field's network is evaluated (0: its output is zero,
+            as a field's on the prior before its first step, and is skipped).
         radius, inv_2r, xi, skip: float32 field radius r, 1 / (2 r) (rounded once, as the
             torch path does), distance factor, skip weight.
         table_size: T; primes: int64 ``[3]`` hash factors already reduced mod T.
@@ -229,7 +231,7 @@ def permuto_blend(p_W, ids, dist, T_W_F, shift, sf, table, w1, b1, w2, b2,
                 if w[k] <= 0:
                     continue
                 f = ids[n, k]
-                if with_net:
+                if with_net and residual[f]:
                     for lvl in range(L):
                         lo = f * C * stride + lvl * table_size
                         sh, sfl = shift[f, lvl], sf[lvl]

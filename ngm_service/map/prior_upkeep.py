@@ -93,9 +93,38 @@ def refuse_slot(
     Returns:
         Keyframes fused (contributors no longer stored are dropped).
     """
-    kids = sorted(prior.contributors.get(int(slot), {}))
-    prior.clear(torch.tensor([int(slot)]))
-    return fuse_views(prior, [int(slot)], T_W_F, kids, views, truncation_m, depth_range_m)
+    return refuse_slots(prior, [slot], T_W_F, views, truncation_m, depth_range_m)
+
+
+def refuse_slots(
+    prior: FieldPrior,
+    slots: Iterable[int],
+    T_W_F: torch.Tensor,
+    views: ViewFn,
+    truncation_m: float,
+    depth_range_m: tuple[float, float],
+) -> int:
+    """Clear some slots' grids and fuse their contributors again at their current poses,
+    keyframe by keyframe: each stored view is read once and fused into every one of the slots
+    it contributed to in one kernel call (after a loop closure nearly every field is stale,
+    and neighbouring fields share most of their keyframes).
+
+    Returns:
+        (slot, keyframe) fusions done (contributors no longer stored are dropped).
+    """
+    slots = [int(s) for s in dict.fromkeys(slots)]
+    by_keyframe: dict[int, list[int]] = {}
+    for s in slots:
+        for kid in prior.contributors.get(s, {}):
+            by_keyframe.setdefault(int(kid), []).append(s)
+    if slots:
+        prior.clear(torch.tensor(slots))
+    done = 0
+    for kid in sorted(by_keyframe):
+        done += len(by_keyframe[kid]) * fuse_views(
+            prior, by_keyframe[kid], T_W_F, [kid], views, truncation_m, depth_range_m
+        )
+    return done
 
 
 def fuse_views(

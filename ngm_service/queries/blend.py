@@ -256,6 +256,7 @@ def _blend_kernel(
     with_color: bool,
     prior_only: bool = False,
     coherent: bool = False,
+    neighbours: tuple[torch.Tensor, torch.Tensor] | None = None,
 ) -> Blended | None:
     """:func:`blend` of one chunk by the numba kernel (``map.cpu_kernels``), None where it
     does not apply (GPU, other encodings, not compiled yet, ``cfg.cpu_kernels`` off)."""
@@ -263,7 +264,7 @@ def _blend_kernel(
     if not cfg.cpu_kernels or not cpu_kernels.applies(bank, p_W.shape[0], with_net, coherent):
         return None  # (before the neighbour search, which the torch path would repeat)
     pts = p_W.numpy()
-    ids, dist = index.knn(pts, cfg.knn, max_distance_m=search_radius_m(bank, cfg))
+    ids, dist = neighbours or nearest_fields(bank, index, pts, cfg)
     done = cpu_kernels.blend_points(
         bank, pts, ids.numpy(), dist.numpy(), cfg, with_net, coherent, with_color
     )
@@ -271,6 +272,15 @@ def _blend_kernel(
         return None
     out = torch.from_numpy(done[0])
     return Blended(out[:, 3], out[:, :3] if with_color else None, torch.from_numpy(done[1]))
+
+
+def nearest_fields(
+    bank: Any, index: FieldIndex, p_W: Any, cfg: QueryConfig
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """The ``cfg.knn`` nearest indexed fields of host points (``FieldIndex.knn``) within the
+    search radius: ``(ids int64 [N, k], dist float32 [N, k])``, for :func:`blend`'s and the
+    prior gradient's ``neighbours``."""
+    return index.knn(p_W, cfg.knn, max_distance_m=search_radius_m(bank, cfg))
 
 
 def blend(
@@ -281,6 +291,7 @@ def blend(
     with_color: bool = False,
     prior_only: bool = False,
     coherent: bool = False,
+    neighbours: tuple[torch.Tensor, torch.Tensor] | None = None,
 ) -> Blended:
     """Blended raw outputs at points, without autograd, chunked by ``cfg.chunk_points``.
 
@@ -296,6 +307,8 @@ def blend(
             CPU the numba kernel then serves any number of points (its table reads stay in
             cache: 309k mesh vertices 0.35 s, against 1.0 s on the torch path; for scattered
             points the torch path wins beyond ``cpu_kernels.MAX_POINTS``).
+        neighbours: The points' nearest fields (:func:`nearest_fields`), found already; the
+            numba kernel uses them instead of searching again.
 
     Returns:
         The blended outputs on the bank's device.
@@ -304,8 +317,10 @@ def blend(
     parts = []
     with torch.no_grad():
         for start in range(0, p_W.shape[0], cfg.chunk_points):
-            chunk = p_W[start : start + cfg.chunk_points]
-            part = _blend_kernel(bank, index, chunk, cfg, with_color, prior_only, coherent)
+            stop = start + cfg.chunk_points
+            chunk = p_W[start:stop]
+            near = None if neighbours is None else tuple(t[start:stop] for t in neighbours)
+            part = _blend_kernel(bank, index, chunk, cfg, with_color, prior_only, coherent, near)
             if part is None:
                 pairs = find_pairs(bank, index, chunk, cfg, with_color)
                 if prior_only:

@@ -225,20 +225,26 @@ def prior_block_volumes(
 
 
 def prior_gradient(
-    bank: Any, index: Any, cfg: Any, p_W: torch.Tensor, eps_m: float
+    bank: Any,
+    index: Any,
+    cfg: Any,
+    p_W: torch.Tensor,
+    eps_m: float,
+    neighbours: tuple[torch.Tensor, torch.Tensor] | None = None,
 ) -> torch.Tensor:
     """float32 ``[N, 3]`` gradient (per metre) of the blended prior s at points, on the
     points' device: central differences ``eps_m`` apart of each field's prior, with the
     point's own blending weights (numba kernel on CPU, else differences of
-    ``blend(prior_only=True)``, which stay on the device: nothing is read back, issue 17)."""
+    ``blend(prior_only=True)``, which stay on the device: nothing is read back, issue 17).
+    ``neighbours``: the points' nearest fields, found already (``blend.nearest_fields``)."""
     from ngm_service.map import cpu_kernels
-    from ngm_service.queries.blend import blend, search_radius_m
+    from ngm_service.queries.blend import blend, nearest_fields
 
     if cfg.cpu_kernels and bank.device.type == "cpu" and cpu_kernels.ready() is not None:
         from ngm_service.map import numba_prior
 
         pts = p_W.detach().cpu().float().contiguous()
-        ids, dist = index.knn(pts.numpy(), cfg.knn, max_distance_m=search_radius_m(bank, cfg))
+        ids, dist = neighbours or nearest_fields(bank, index, pts.numpy(), cfg)
         grad = np.zeros((pts.shape[0], 3), np.float32)
         f32, prior = np.float32, bank.prior
         numba_prior.prior_gradient(

@@ -13,7 +13,7 @@ from ngm_service.core.transfer import read_back, upload
 from ngm_service.core.types import MeshResult
 from ngm_service.map.neighbours import FieldIndex
 from ngm_service.queries import mesh_blocks as mb
-from ngm_service.queries.blend import blend
+from ngm_service.queries.blend import blend, nearest_fields
 from ngm_service.queries.config import QueryConfig
 from ngm_service.queries.mesh_prior import prior_gradient
 from ngm_service.queries.sdf import color_uint8
@@ -89,10 +89,13 @@ def finish_blocks(
         return
     p_W = torch.from_numpy(np.concatenate([b.verts_idx for b in parts]) * grid.voxel_m).float()
     p_W = upload(p_W, torch.device(bank.device))  # once for the colour, gradient and seen mask
-    full = blend(bank, index, p_W, cfg, with_color=True, coherent=True)
+    # one neighbour search for the blend and the prior's gradient (the host's kernels)
+    on_host = p_W.device.type == "cpu" and not index.searches_on_device()
+    near = nearest_fields(bank, index, p_W.numpy(), cfg) if on_host else None
+    full = blend(bank, index, p_W, cfg, with_color=True, coherent=True, neighbours=near)
     cols = [color_uint8(full.rgb).float()]  # whole numbers 0..255: exact in float32
     if prior_first:
-        cols.append(newton_offsets(bank, index, cfg, p_W, full, grid.voxel_m))
+        cols.append(newton_offsets(bank, index, cfg, p_W, full, grid.voxel_m, near))
     if seen_fn is not None:
         cols.append(seen_fn(p_W, float(bank.truncation_m)).float()[:, None])
     host = read_back(torch.cat(cols, 1))
@@ -117,11 +120,12 @@ def newton_offsets(
     p_W: torch.Tensor,
     full: Any,
     voxel_m: float,
+    neighbours: tuple[torch.Tensor, torch.Tensor] | None = None,
 ) -> torch.Tensor:
     """float32 ``[V, 3]`` on the device: one Newton step from vertices on the prior's zero set
     onto the zero set of prior + network, along the prior's gradient
     (``mesh_prior.prior_gradient``); at most one voxel, zero where unobserved."""
-    grad = prior_gradient(bank, index, cfg, p_W, 0.1 * voxel_m)  # [V, 3] ds/dp, per metre
+    grad = prior_gradient(bank, index, cfg, p_W, 0.1 * voxel_m, neighbours)  # [V, 3] per m
     g2 = (grad * grad).sum(1, keepdim=True).clamp_min(1e-12)
     step = -full.s[:, None] * grad / g2
     norm = torch.linalg.vector_norm(step, dim=1, keepdim=True)

@@ -199,3 +199,30 @@ def test_compile_failure_leaves_the_torch_path(
     bank.infer_pairs = lambda *a, **k: calls.append(1) or original(*a, **k)
     out = blend(bank, FieldIndex(bank), p_W, QueryConfig())
     assert calls == [1] and out.s.shape == (300,)
+
+
+def test_kernel_skips_only_the_networks_of_fields_that_never_trained() -> None:
+    """With the prior, a field's output layer starts at zero, so before its first step its
+    residual is zero and the kernel skips its network: the answers equal the torch path's,
+    which evaluates every network, and a field that trained is evaluated."""
+    from ngm_service.map.config import EncodingConfig, MapConfig, PriorConfig
+    from ngm_service.map.field_bank import FieldBank
+
+    cfg = MapConfig(
+        initial_capacity=8,
+        encoding=EncodingConfig(compile="off", init_scale=0.1, levels=12),
+        prior=PriorConfig(enabled=True, voxel_size_m=0.25),
+    )
+    bank = FieldBank(cfg, "cpu", seed=1)
+    ids = bank.add_fields(torch.tensor([[0.0, 0, 0], [1, 0, 0], [0, 1.5, 0]]), [0, 0, 1])
+    bank.prior.weight[ids] = 1  # observed everywhere, s = 0.2
+    bank.prior.tsdf[ids] = int(0.2 * 32767)
+    trained = ids[:2]
+    g = torch.Generator().manual_seed(4)
+    bank.params["w2"][trained] = torch.randn(2, *bank.params["w2"].shape[1:], generator=g)
+    bank.iterations[trained] = 3
+    p_W = query_points(bank, 3000, seed=5)
+    ref, got = both_paths(bank, p_W, QueryConfig())
+    assert torch.equal(got.observed, ref.observed)
+    torch.testing.assert_close(got.s, ref.s, atol=2e-6, rtol=1e-5)
+    assert (ref.s[ref.observed] - 0.2).abs().max() > 0.01, "the trained residuals count"

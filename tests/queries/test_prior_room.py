@@ -90,6 +90,7 @@ def test_newton_step_puts_vertices_on_the_zero_set_of_prior_plus_network() -> No
         mapper.add_keyframe(kf)
     ids = mapper.bank.alive_ids()
     mapper.bank.params["b2"][ids, 3] = -0.3
+    mapper.bank.iterations[ids] = 1  # as after a step (a field that never trained is skipped)
     mesh = mapper.mesh(0.03)
     off = np.abs(mapper.sdf(mesh.vertices_W).sdf_m)
     assert np.median(off) < 0.003 and np.quantile(off, 0.95) < 0.012  # measured 0.9, 5.7 mm
