@@ -150,6 +150,35 @@ def test_numba_fusion_equals_the_torch_reference(color: bool) -> None:
         assert (a.rgb.int() - b.rgb.int()).abs().max() <= 1
 
 
+def test_repair_keyframe_by_keyframe_equals_field_by_field() -> None:
+    """``refuse_slots`` reads each view once for all the slots it fed; the grids are those
+    of fusing every slot again on its own, and every slot keeps its contributors."""
+    from ngm_service.map.prior_upkeep import StoredView, refuse_slot, refuse_slots
+
+    T_W_C, k, depth, rgb = wall_keyframe()
+    T_W_F = torch.eye(4).repeat(3, 1, 1)
+    T_W_F[:, :3, 3] = torch.tensor([[0.0, 0.0, 1.5], [0.4, 0.0, 1.4], [-0.3, 0.2, 1.6]])
+    views = {}
+    for kid in range(3):  # three views from slightly different places
+        T = T_W_C.copy()
+        T[0, 3] = 0.05 * kid
+        views[kid] = StoredView(T, k, depth, rgb)
+    fed = {0: [0, 1, 2], 1: [0, 2], 2: [1, 2]}  # keyframe -> slots it was fused into
+    a, b = prior(0.1, True, 3), prior(0.1, True, 3)
+    for p in (a, b):
+        for kid, slots in fed.items():
+            idx = torch.tensor(slots)
+            prior_fusion.fuse_keyframe(
+                p, idx, T_W_F[idx], views[kid].T_W_C, k, depth, rgb, TAU, (0.05, 10.0), kid
+            )
+    together = refuse_slots(a, [0, 1, 2], T_W_F, views.get, TAU, (0.05, 10.0))
+    one_by_one = sum(refuse_slot(b, s, T_W_F, views.get, TAU, (0.05, 10.0)) for s in range(3))
+    assert together == one_by_one == 7
+    for name in ("tsdf", "weight", "rgb", "color_weight"):
+        assert torch.equal(getattr(a, name), getattr(b, name)), name
+    assert {s: sorted(c) for s, c in a.contributors.items()} == {0: [0, 1], 1: [0, 2], 2: [0, 1, 2]}
+
+
 def test_fields_in_view_keeps_what_the_frustum_meets() -> None:
     _, k, _, _ = wall_keyframe()
     centers = np.array([[0, 0, 2.0], [0, 0, -3.0], [10.0, 0, 1.0], [0, 0, 30.0], [1.5, 0, 1.0]])
