@@ -219,6 +219,7 @@ class NgmClient(IngestCalls, ReadinessCalls, WatchCalls):
         bounds: Any = None,
         format: str = "ply",
         *,
+        since_version: int | None = None,
         timeout_s: float | None = None,
     ) -> Mesh:
         """Extract a mesh of the map.
@@ -227,18 +228,24 @@ class NgmClient(IngestCalls, ReadinessCalls, WatchCalls):
             voxel_size_m: Marching-cubes voxel size, metres.
             bounds: None (the whole map) or ``(min_xyz, max_xyz)`` in world metres.
             format: ``ply`` or ``glb`` (file bytes in ``Mesh.data``) or ``arrays``.
+            since_version: Only the blocks that changed after this map version (pass the last
+                reply's ``map_version``): ``Mesh.region_blocks`` lists them, and their
+                triangles replace what you had there (``Mesh.face_blocks``); None in it means
+                the service sent a whole mesh.
             timeout_s: Request timeout (default ``slow_timeout_s``).
 
         Returns:
             ``Mesh``; ``Mesh.save(path)`` writes the PLY/GLB file.
 
         Example:
-            >>> ngm.mesh(0.02).save("map.ply")   # doctest: +SKIP
+            >>> full = ngm.mesh(0.02, format="arrays")                        # doctest: +SKIP
+            >>> news = ngm.mesh(0.02, format="arrays", since_version=full.map_version)  # +SKIP
         """
         lo, hi = (None, None) if bounds is None else (list(bounds[0]), list(bounds[1]))
         req = build_message(
-            MeshRequest, voxel_size_m=voxel_size_m, bounds_min=lo, bounds_max=hi, format=format
-        )  # type: ignore[arg-type]
+            MeshRequest, voxel_size_m=voxel_size_m, bounds_min=lo, bounds_max=hi, format=format,
+            since_version=since_version,
+        )  # type: ignore[arg-type]  # fmt: skip
         timeout_s = self.slow_timeout_s if timeout_s is None else timeout_s
         data = self._request(self.keys.mesh, req, timeout_s, zt.PRIORITY_BULK)
         return Mesh.from_reply(zt.decode_reply(data, MeshReply, self.keys.mesh))

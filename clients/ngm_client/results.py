@@ -61,6 +61,10 @@ class Mesh:
         map_version: Map version the mesh was extracted from.
         extract_s: Extraction time in the service, seconds.
         timings: Where the service spent the request's time (``MeshReply.timings``).
+        region_blocks: int32 ``[B, 3]`` blocks a changed-region mesh holds (their triangles
+            replace a client's there; a block without any is empty now); None: a whole mesh.
+        block_size_m: Edge of those blocks, metres (block ``b`` spans ``[b, b + 1) * edge``).
+        face_blocks: int32 ``[F]`` row of ``region_blocks`` of each triangle.
     """
 
     format: str
@@ -73,6 +77,9 @@ class Mesh:
     map_version: int
     extract_s: float
     timings: dict[str, float] = field(default_factory=dict)
+    region_blocks: np.ndarray | None = None
+    block_size_m: float | None = None
+    face_blocks: np.ndarray | None = None
 
     @staticmethod
     def from_reply(r: MeshReply) -> Mesh:
@@ -88,6 +95,9 @@ class Mesh:
             map_version=r.map_version,
             extract_s=r.extract_s,
             timings=dict(r.timings),
+            region_blocks=None if r.region_blocks is None else r.region_blocks.to_numpy(),
+            block_size_m=r.block_size_m,
+            face_blocks=None if r.face_blocks is None else r.face_blocks.to_numpy(),
         )
 
     def save(self, path: str | Path) -> Path:

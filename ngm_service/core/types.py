@@ -109,6 +109,12 @@ class MeshResult:
             ``queue_s`` (waiting for the worker), ``refusion_s`` (waiting for the keyframes and
             prior re-fusions before it: read your writes) and ``other_work_s`` (training and
             ingest between its units).
+        map_version: The map version the mesh reflects (None: not known).
+        region_blocks: int64 ``[B, 3]`` when the mesh holds only the blocks that changed
+            since a version (a changed-region mesh): those blocks, of ``block_size_m`` each
+            (block ``b`` spans ``[b, b + 1) * block_size_m``), whose triangles replace what a
+            client had there (none: it is empty now); None for a whole mesh.
+        face_blocks: int32 ``[F]`` row of ``region_blocks`` each face lies in (a region).
     """
 
     vertices_W: np.ndarray
@@ -116,6 +122,10 @@ class MeshResult:
     colors: np.ndarray
     extract_s: float = 0.0
     timings: dict[str, float] = field(default_factory=dict)
+    map_version: int | None = None
+    region_blocks: np.ndarray | None = None
+    block_size_m: float | None = None
+    face_blocks: np.ndarray | None = None
 
 
 @dataclass(frozen=True)

@@ -135,6 +135,8 @@ class ExtractMesh(Command):
 
     voxel_size_m: float
     bounds: tuple[tuple[float, float, float], tuple[float, float, float]] | None = None
+    since_version: int | None = None
+    """Only the blocks that changed after this map version (a changed-region mesh)."""
     lane = Lane.SLOW
 
 

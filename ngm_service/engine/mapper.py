@@ -163,7 +163,7 @@ class Mapper(MapIngest, MapState):
         report = self.trainer.step(self.store, self._observed, guard=self.write_guard)
         self.iterations += 1
         if report.touched_field_ids:
-            self.mesh_cache.mark_dirty(report.touched_field_ids)
+            self.mesh_cache.mark_trained(report.touched_field_ids)
             self.map_version += 1
         return report
 
@@ -186,9 +186,15 @@ class Mapper(MapIngest, MapState):
             self.bank, self.index, p_W, self.query_cfg, with_grad=with_grad, with_color=with_color
         )
 
-    def mesh(self, voxel_size_m: float | None = None, bounds: Any = None) -> MeshResult:
-        """Mesh of the map (block cache reused between calls)."""
-        steps = self.mesh_steps(voxel_size_m, bounds)
+    def mesh(
+        self,
+        voxel_size_m: float | None = None,
+        bounds: Any = None,
+        since_version: int | None = None,
+    ) -> MeshResult:
+        """Mesh of the map (block cache reused between calls); ``since_version``: only the
+        blocks changed after that map version (``MeshResult.region_blocks``)."""
+        steps = self.mesh_steps(voxel_size_m, bounds, since_version=since_version)
         while True:
             try:
                 next(steps)
@@ -196,7 +202,12 @@ class Mapper(MapIngest, MapState):
                 return done.value
 
     def mesh_steps(
-        self, voxel_size_m: float | None = None, bounds: Any = None, *, unit_s: float | None = None
+        self,
+        voxel_size_m: float | None = None,
+        bounds: Any = None,
+        *,
+        unit_s: float | None = None,
+        since_version: int | None = None,
     ) -> Generator[None, None, MeshResult]:
         """:meth:`mesh` in block batches: yields between batches, returns the ``MeshResult``
         (``unit_s``: size the batches to take about that long, see ``extract_mesh_steps``)."""
@@ -209,6 +220,8 @@ class Mapper(MapIngest, MapState):
             bounds=box,
             cache=self.mesh_cache,
             unit_s=unit_s,
+            version=self.map_version,
+            since_version=since_version,
             # with the prior, coverage already marks unobserved space (no surface there)
             seen_fn=self._seen
             if self.query_cfg.mesh_cull_unseen and self.bank.prior is None

@@ -78,8 +78,13 @@ class MapIngest:
         observed = observed_fields(self.bank, T_W_C, depth, it).cpu()
         with self._guard():
             self._observed = observed
-            fused = fuse_into_bank(self.bank, kid, T_W_C, it, depth, kf.rgb)
-            self.mesh_cache.mark_dirty(np.concatenate([new_ids.cpu().numpy(), observed, fused]))
+            boxes: list[np.ndarray] = []
+            fused = fuse_into_bank(self.bank, kid, T_W_C, it, depth, kf.rgb, boxes)
+            if self.bank.prior is not None:  # the mesh changes where the priors did
+                self.mesh_cache.mark_dirty(new_ids.cpu().numpy())
+                self.mesh_cache.mark_boxes(np.concatenate([np.zeros((0, 2, 3)), *boxes]))
+            else:
+                self.mesh_cache.mark_dirty(np.concatenate([new_ids.cpu().numpy(), observed, fused]))
             self._last_camera = (it, depth)
             self.map_version += 1
         return IngestResult(kid, tuple(int(i) for i in new_ids.tolist()), False)

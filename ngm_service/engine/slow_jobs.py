@@ -74,7 +74,11 @@ def slow_job(
     if isinstance(cmd, ExtractMesh):
         steps = getattr(mapper, "mesh_steps", None)
         if steps is not None:  # a mapper that meshes in block batches, yielding between
-            kw = {"unit_s": unit_s} if unit_s is not None and _takes(steps, "unit_s") else {}
+            kw: dict[str, Any] = (
+                {"unit_s": unit_s} if unit_s is not None and _takes(steps, "unit_s") else {}
+            )
+            if cmd.since_version is not None:
+                kw["since_version"] = cmd.since_version
             return steps(cmd.voxel_size_m, cmd.bounds, **kw)
         return _one_unit(lambda: mapper.mesh(cmd.voxel_size_m, cmd.bounds))
     if isinstance(cmd, RenderView):

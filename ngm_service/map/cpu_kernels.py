@@ -159,7 +159,7 @@ def _run_tiny_prior(npk: ModuleType, nsf: ModuleType) -> None:
     npk.fuse(
         tsdf, w, rgb, cw, np.zeros(1, np.int64), T_C_F, np.ones(4, f32), np.zeros((1, 1), f32),
         np.zeros((1, 1, 3), u8), np.zeros((1, 1), f32), 8, n, f32(1.0), f32(0.5), f32(0.1),
-        f32(0.1), f32(1.0), 8, True, np.zeros(1, np.int64),
+        f32(0.1), f32(1.0), 8, True, np.zeros(1, np.int64), np.zeros(1, u8),
     )  # fmt: skip
     T_W_F = np.eye(4, dtype=f32)[None]
     npk.prior_volumes(

@@ -19,7 +19,7 @@ import numpy as np
 from numba import njit, prange
 
 from ngm_service.map.numba_prior_blend import prior_at, prior_gradient, prior_sample, prior_volumes
-from ngm_service.map.prior import TSDF_SCALE
+from ngm_service.map.prior import FUSION_BLOCK, TSDF_SCALE
 
 __all__ = ["depth_tiles", "fuse", "prior_at", "prior_gradient", "prior_sample", "prior_volumes"]
 
@@ -30,24 +30,30 @@ _INV_SCALE = _F32(1.0 / TSDF_SCALE)
 
 @njit(inline="always")
 def _update_voxel(tsdf, weight, rgb, cweight, lin, s, near, image, vi, ui, wmax, use_color):
-    """Running averages of one grid point with one observation."""
+    """Running averages of one grid point with one observation; returns whether what a
+    query reads changed (its s, that it is observed, or its colour), not just its counts."""
     w = np.int64(weight[lin])
     wf = _F32(w)
-    old = _F32(tsdf[lin]) * _INV_SCALE
+    before = tsdf[lin]
+    old = _F32(before) * _INV_SCALE
     new = (old * wf + s) / (wf + _F32(1.0))
     tsdf[lin] = np.int16(np.floor(new * _SCALE + _F32(0.5)))
     weight[lin] = np.uint8(min(w + 1, wmax))
+    changed = w == 0 or tsdf[lin] != before
     if use_color and near:
         cw = np.int64(cweight[lin])
         cwf = _F32(cw)
+        changed = changed or cw == 0
         for ch in range(3):
-            o = _F32(rgb[3 * lin + ch])
+            o = rgb[3 * lin + ch]
             x = _F32(image[vi, ui, ch])
-            rgb[3 * lin + ch] = np.uint8(np.floor((o * cwf + x) / (cwf + _F32(1.0)) + _F32(0.5)))
+            rgb[3 * lin + ch] = np.uint8(np.floor((_F32(o) * cwf + x) / (cwf + _F32(1.0)) + 0.5))
+            changed = changed or rgb[3 * lin + ch] != o
         cweight[lin] = np.uint8(min(cw + 1, wmax))
+    return changed
 
 
-_BLOCK = 8
+_BLOCK = FUSION_BLOCK
 """Grid points per edge of the blocks that fusion culls as a whole."""
 
 
@@ -91,7 +97,7 @@ def _block_visible(R, x0, y0, z0, m0, m1, m2, radius, spacing, fx, fy, cx, cy, W
 
 @njit(parallel=True, nogil=True, boundscheck=False, cache=True)
 def fuse(tsdf, weight, rgb, cweight, slots, T_C_F, intr, depth, image, tiles_max, tile,
-         n, spacing, radius, tau, dmin, dmax, wmax, use_color, counts):  # fmt: skip
+         n, spacing, radius, tau, dmin, dmax, wmax, use_color, counts, changed):  # fmt: skip
     """Fuse one depth image into the grids of fields ``slots`` (projective TSDF).
 
     Blocks of ``_BLOCK``^3 grid points that cannot change are skipped as a whole (most of a
@@ -107,6 +113,8 @@ def fuse(tsdf, weight, rgb, cweight, slots, T_C_F, intr, depth, image, tiles_max
         n, spacing, radius: grid points per axis, their spacing and the field radius.
         tau, dmin, dmax: truncation and valid depth range, metres; wmax: weight cap.
         counts: int64 ``[m * blocks]`` written: updated grid points per (field, block).
+        changed: uint8 ``[m * blocks]`` written: 1 where a value a query reads changed
+            (the mesh recomputes what is near those blocks only).
     """
     H, W = depth.shape
     fx, fy, cx, cy = intr[0], intr[1], intr[2], intr[3]
@@ -120,6 +128,7 @@ def fuse(tsdf, weight, rgb, cweight, slots, T_C_F, intr, depth, image, tiles_max
         f = slots[j]
         R = T_C_F[j]
         counts[item] = 0
+        changed[item] = 0
         if not _block_visible(R, x0, y0, z0, m0, m1, m2, radius, spacing, fx, fy, cx, cy, W,
                               H, dmin, tau, tile, tiles_max):  # fmt: skip
             continue
@@ -148,10 +157,11 @@ def fuse(tsdf, weight, rgb, cweight, slots, T_C_F, intr, depth, image, tiles_max
                     if sdf < -tau:
                         continue
                     s = min(_F32(1.0), sdf * inv_tau)
-                    _update_voxel(
+                    if _update_voxel(
                         tsdf, weight, rgb, cweight, row + z, s, abs(sdf) < tau, image, vi, ui,
                         wmax, use_color,
-                    )  # fmt: skip
+                    ):  # fmt: skip
+                        changed[item] = 1
                     hits += 1
         counts[item] = hits
 

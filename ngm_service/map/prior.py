@@ -32,6 +32,9 @@ NO_DATA_S = 1.0
 """Prior s where no corner was observed (free space, as outside every field)."""
 NO_DATA_RGB = 0.5
 """Prior colour where no corner has colour."""
+FUSION_BLOCK = 8
+"""Grid points per edge of the blocks the fusion kernel culls as a whole and reports changes
+of (``map.numba_prior``, ``prior_fusion.changed_world_boxes``)."""
 KERNEL_ON = frozenset({"cpu"})
 """Device types whose reads without autograd go to the numba kernel once it is compiled
 (``cpu_kernels.prior_sample``); the host-sync tests count the torch path of the others."""

@@ -21,7 +21,7 @@ from torch import Tensor
 
 from ngm_service.core.geometry import invert_se3_np
 from ngm_service.core.types import Intrinsics
-from ngm_service.map.prior import TSDF_SCALE, FieldPrior
+from ngm_service.map.prior import FUSION_BLOCK, TSDF_SCALE, FieldPrior
 
 logger = logging.getLogger(__name__)
 
@@ -66,6 +66,7 @@ def fuse_keyframe(
     truncation_m: float,
     depth_range_m: tuple[float, float],
     keyframe_id: int | None = None,
+    changed_boxes: list[np.ndarray] | None = None,
 ) -> int:
     """Fuse one keyframe into the grids of ``slots``.
 
@@ -78,6 +79,9 @@ def fuse_keyframe(
         truncation_m: tau.
         depth_range_m: Valid depth (min, max).
         keyframe_id: Recorded as a contributor of every slot it reached.
+        changed_boxes: Appended: world boxes ``[k, 2, 3]`` (min, max) around the grid points
+            whose values changed (blocks of ``_BLOCK``^3 points; whole fields on the torch
+            path), for the mesh cache.
 
     Returns:
         Grid points updated.
@@ -89,16 +93,20 @@ def fuse_keyframe(
     T_C_F = T_C_W[None] @ torch.as_tensor(T_W_F).detach().cpu().double().numpy()
     depth = np.ascontiguousarray(depth_m, np.float32)
     image = np.ascontiguousarray(rgb, np.uint8)
+    done = None
     if prior.device.type == "cpu":
-        hits = _fuse_numba(
+        done = _fuse_numba(
             prior, slots, T_C_F, intrinsics, depth, image, truncation_m, depth_range_m
         )
-    else:
-        hits = None
-    if hits is None:
+    if done is None:
         hits = fuse_torch(
             prior, slots, T_C_F, intrinsics, depth, image, truncation_m, depth_range_m
         )
+        blocks = None  # which of a field's points changed is not known: all of them
+    else:
+        hits, blocks = done
+    if changed_boxes is not None:
+        changed_boxes.append(changed_world_boxes(prior, T_W_F, hits > 0, blocks))
     if keyframe_id is not None:
         for j, (s, h) in enumerate(zip(slots.tolist(), hits.tolist(), strict=True)):
             if h > 0:
@@ -116,8 +124,9 @@ def _fuse_numba(
     tau: float,
     depth_range_m: tuple[float, float],
 ) -> np.ndarray | None:
-    """Per-slot hits of the numba kernel, or None without numba (or while it compiles in the
-    background: a call now would wait for numba's compiler lock, seconds to a minute)."""
+    """Per-slot hits and the ``[m, blocks]`` changed blocks of the numba kernel, or None
+    without numba (or while it compiles in the background: a call now would wait for numba's
+    compiler lock, seconds to a minute)."""
     from ngm_service.map import cpu_kernels
 
     if cpu_kernels.loading():
@@ -129,6 +138,7 @@ def _fuse_numba(
     m, n = slots.numel(), prior.n
     nb = -(-n // numba_prior._BLOCK)
     counts = np.zeros(m * nb**3, np.int64)
+    changed = np.zeros(m * nb**3, np.uint8)
     one = np.zeros(1, np.uint8)
     f32 = np.float32
     numba_prior.fuse(
@@ -151,8 +161,36 @@ def _fuse_numba(
         int(prior.cfg.max_weight),
         prior.color,
         counts,
+        changed,
     )
-    return counts.reshape(m, -1).sum(axis=1)
+    return counts.reshape(m, -1).sum(axis=1), changed.reshape(m, -1).astype(bool)
+
+
+def changed_world_boxes(
+    prior: FieldPrior, T_W_F: Tensor, slot_hit: np.ndarray, blocks: np.ndarray | None
+) -> np.ndarray:
+    """float64 ``[k, 2, 3]`` world boxes (min, max) of the changed grid blocks of each slot
+    (``blocks``: bool ``[m, nb^3]``; None: the whole cube of every slot with a hit)."""
+    B = FUSION_BLOCK
+    n, sp, r = prior.n, float(prior.spacing_m), float(prior.radius_m)
+    nb = -(-n // B)
+    if blocks is None:
+        rows = np.flatnonzero(slot_hit)
+        lo_i = np.zeros((len(rows), 3), np.int64)
+        hi_i = np.full((len(rows), 3), n - 1, np.int64)
+    else:
+        rows, b = np.nonzero(blocks)
+        ijk = np.stack([b // (nb * nb), (b // nb) % nb, b % nb], 1)
+        lo_i, hi_i = ijk * B, np.minimum(ijk * B + B - 1, n - 1)
+    if not len(rows):
+        return np.zeros((0, 2, 3))
+    lo_F, hi_F = -r + lo_i * sp, -r + hi_i * sp  # [k, 3] in the field frame
+    corners = np.stack(
+        [np.where([(c >> 2) & 1, (c >> 1) & 1, c & 1], hi_F, lo_F) for c in range(8)], 1
+    )  # [k, 8, 3]
+    T = torch.as_tensor(T_W_F).detach().cpu().double().numpy()[rows]
+    world = np.einsum("kij,kcj->kci", T[:, :3, :3], corners) + T[:, None, :3, 3]
+    return np.stack([world.min(1), world.max(1)], 1)
 
 
 _TILE = 8
@@ -251,8 +289,11 @@ def fuse_into_bank(
     intrinsics: Intrinsics,
     depth_m: np.ndarray,
     rgb: np.ndarray,
+    changed_boxes: list[np.ndarray] | None = None,
 ) -> np.ndarray:
-    """Fuse a keyframe into the prior of every live field of ``bank`` whose cube it sees.
+    """Fuse a keyframe into the prior of every live field of ``bank`` whose cube it sees
+    (``changed_boxes``: appended, the world boxes around what changed, see
+    :func:`fuse_keyframe`).
 
     Returns:
         int64 slots that were considered (empty without prior or valid depth).
@@ -272,6 +313,6 @@ def fuse_into_bank(
     T_W_F = bank.T_W_F[slots.to(bank.device)]  # type: ignore[attr-defined]
     fuse_keyframe(
         prior, slots, T_W_F, T_W_C, intrinsics, depth, rgb, tau,
-        (cfg.min_depth_m, cfg.max_depth_m), keyframe_id,
+        (cfg.min_depth_m, cfg.max_depth_m), keyframe_id, changed_boxes,
     )  # fmt: skip
     return slots.numpy()

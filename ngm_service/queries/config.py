@@ -47,6 +47,11 @@ class QueryConfig(BaseModel):
     """Coarse cells within this factor of their half diagonal of the surface are refined."""
     mesh_block_cells: int = Field(32, ge=4, le=128)
     """Marching-cubes block edge in voxels (a multiple of 8; blocks are cached)."""
+    mesh_refine_steps: int = Field(8, ge=1)
+    """With ``mesh_prior_first``: training steps a field takes before the mesh blocks within
+    its reach are refined and coloured again (its triangles come from the prior and stay; the
+    residual moves little per step on a map in use, and refining every block after every step
+    made a live map's repeated mesh cost a full refinement). 1: after every step."""
     mesh_blocks_per_step: int = Field(64, ge=1)
     """Blocks computed per step of an incremental extraction (bounds memory and latency)."""
     mesh_coarse_factor: int = Field(4, ge=1, le=8)

@@ -5,86 +5,34 @@ Steps: candidate blocks = blocks intersecting the spheres of the fields trained 
 blended query for all unique coarse samples) finds near-surface cells; the fine samples in those
 cells are evaluated once each; marching cubes (scikit-image) per block; vertices are welded across
 block seams by their lattice edge; colours come from a blended colour query. Block results are
-kept in a ``MeshCache`` and recomputed only near fields that changed since the last extraction.
+kept in a ``MeshCache`` (``queries.mesh_cache``): marched again only near fields whose geometry
+changed, refined again only near fields that trained, and a mesh can be asked for the blocks
+changed since a map version only (a viewer's changed-region mesh).
 """
 
 from __future__ import annotations
 
 import time
-from collections.abc import Callable, Generator
-from dataclasses import dataclass, field
+from collections.abc import Generator
 from typing import Any
 
 import numpy as np
 import torch
 
-from ngm_service.core.transfer import read_back, upload
 from ngm_service.core.types import MeshResult
 from ngm_service.map.neighbours import FieldIndex
 from ngm_service.queries import mesh_blocks as mb
-from ngm_service.queries.blend import blend, skip_distance_m
+from ngm_service.queries.blend import skip_distance_m
 from ngm_service.queries.config import QueryConfig
-from ngm_service.queries.mesh_prior import prior_block_volumes, prior_surface_blocks
-from ngm_service.queries.mesh_weld import Block, crop, finish_blocks, march, weld
+from ngm_service.queries.mesh_cache import MeshCache, MeshStats
+from ngm_service.queries.mesh_compute import SeenFn, compute_blocks
+from ngm_service.queries.mesh_prior import (
+    prior_margin_m,
+    prior_surface_blocks,
+)
+from ngm_service.queries.mesh_weld import crop, finish_blocks, weld
 
-SeenFn = Callable[[torch.Tensor, float], torch.Tensor]
-"""(p_W [N, 3], depth margin metres) -> bool [N]: some keyframe has seen the point."""
-
-
-@dataclass
-class MeshStats:
-    """What the last extraction did (for tests, logs and benchmarks)."""
-
-    candidate_blocks: int = 0
-    computed_blocks: int = 0
-    reused_blocks: int = 0
-    surface_blocks: int = 0
-    coarse_points: int = 0
-    fine_points: int = 0
-    setup_s: float = 0.0
-    """Candidate blocks and the cache check."""
-    evaluate_s: float = 0.0
-    """Field evaluation: the prior's or the blend's volumes, the vertices' refinement and
-    colours."""
-    march_s: float = 0.0
-    """Marching cubes."""
-    weld_s: float = 0.0
-    """Welding the blocks (and cropping)."""
-
-    def timings(self) -> dict[str, float]:
-        """The stage times, seconds."""
-        return {
-            "setup_s": self.setup_s,
-            "evaluate_s": self.evaluate_s,
-            "march_s": self.march_s,
-            "weld_s": self.weld_s,
-        }
-
-
-@dataclass
-class MeshCache:
-    """Per-block results of previous extractions and the fields changed since.
-
-    Call ``mark_dirty`` with every field id that was trained, added, moved or removed; the next
-    extraction recomputes only blocks within reach of those fields (old and new positions).
-    """
-
-    blocks: dict[tuple[int, int, int], Block] = field(default_factory=dict)
-    dirty: set[int] = field(default_factory=set)
-    centers_W: dict[int, np.ndarray] = field(default_factory=dict)
-    key: tuple | None = None
-    last_stats: MeshStats = field(default_factory=MeshStats)
-
-    def mark_dirty(self, field_ids: Any) -> None:
-        """Record fields whose outputs or poses changed."""
-        self.dirty.update(int(i) for i in np.asarray(field_ids).reshape(-1))
-
-    def clear(self) -> None:
-        """Forget every block (the next extraction recomputes all)."""
-        self.blocks.clear()
-        self.dirty.clear()
-        self.centers_W.clear()
-        self.key = None
+__all__ = ["MeshCache", "MeshStats", "extract_mesh", "extract_mesh_steps", "mesh_to_bytes"]
 
 
 def mesh_field_ids(bank: Any, min_iterations: int) -> torch.Tensor:
@@ -142,6 +90,8 @@ def extract_mesh_steps(
     cache: MeshCache | None = None,
     seen_fn: SeenFn | None = None,
     unit_s: float | None = None,
+    version: int = 0,
+    since_version: int | None = None,
 ) -> Generator[None, None, MeshResult]:
     """:func:`extract_mesh` as a generator that yields after every ``cfg.mesh_blocks_per_step``
     blocks (the engine serves fast queries in between) and returns the ``MeshResult``.
@@ -150,6 +100,9 @@ def extract_mesh_steps(
     ``FIRST_BATCH_BLOCKS``) to take about ``unit_s`` each, never more than
     ``cfg.mesh_blocks_per_step``, and the set-up (candidate blocks) and the weld are units of
     their own. Fields marked dirty while it runs stay dirty for the next extraction.
+    ``version``: the map version the mesh reflects (recorded per changed block);
+    ``since_version``: return only the blocks changed after it (``MeshResult.region_blocks``;
+    the whole mesh when the cache cannot tell).
     """
     t0 = time.perf_counter()
     voxel = float(voxel_size_m or cfg.mesh_voxel_size_m)
@@ -170,13 +123,22 @@ def extract_mesh_steps(
         blocks, masks, sub = prior_surface_blocks(bank, grid, ids, box)
     else:
         blocks = mb.candidate_blocks(grid, sub_index.centers_W, bank.radius_m, box)
-    dirty, cache.dirty = cache.dirty, set()
-    todo = _blocks_to_compute(cache, dirty, grid, blocks, centers, bank, cfg, box, seen_fn)
-    stats = MeshStats(candidate_blocks=len(blocks), computed_blocks=int(todo.sum()))
-    stats.reused_blocks = stats.candidate_blocks - stats.computed_blocks
-    stats.setup_s = time.perf_counter() - t0
+    if prior_first:
+        dirty, trained, boxes = cache.take_changes(cfg.mesh_refine_steps)
+    else:  # the network is the geometry: a trained field is a changed one, at once
+        dirty, trained, boxes = cache.take_changes(1)
+        dirty, trained = dirty | trained, set()
+    todo = _blocks_to_compute(cache, dirty, grid, blocks, centers, bank, cfg, box, seen_fn, version)
+    if len(boxes) and not todo.all():  # where fused keyframes changed the priors
+        todo |= mb.blocks_meeting(grid, blocks, boxes, prior_margin_m(bank, grid))
     keys = [tuple(int(v) for v in b) for b in blocks]
+    refine = _blocks_near(cache, trained, grid, blocks, centers, bank, cfg) & ~todo
+    stats = MeshStats(candidate_blocks=len(blocks), computed_blocks=int(todo.sum()))
+    stats.refined_blocks = int(refine.sum())
+    stats.reused_blocks = stats.candidate_blocks - stats.computed_blocks - stats.refined_blocks
+    stats.setup_s = time.perf_counter() - t0
     kept = {k: cache.blocks[k] for k, t in zip(keys, todo, strict=True) if not t}
+    refining = [k for k, r in zip(keys, refine, strict=True) if r]
     compute = blocks[todo]
     cmasks = None if masks is None else masks[todo]
     most = cfg.mesh_blocks_per_step
@@ -190,7 +152,7 @@ def extract_mesh_steps(
         cells = None if cmasks is None else (cmasks[part], sub)
         t0_batch = time.perf_counter()
         kept.update(
-            _compute_blocks(bank, sub_index, cfg, grid, batch, stats, seen_fn, prior_first, cells)
+            compute_blocks(bank, sub_index, cfg, grid, batch, stats, seen_fn, prior_first, cells)
         )
         start += len(batch)
         if unit_s is not None:
@@ -199,20 +161,86 @@ def extract_mesh_steps(
             n = _next_batch(len(batch), elapsed, unit_s, most, worst_s)
         if start < len(compute) or (unit_s is not None and len(compute)):
             yield
-    cache.blocks, cache.centers_W, cache.last_stats = kept, centers, stats
+    yield from _refine_blocks(bank, sub_index, cfg, grid, kept, refining, stats, unit_s)
+    changed = {k for k, t in zip(keys, todo, strict=True) if t} | set(refining)
+    cache.store(kept, changed, version)
+    cache.centers_W, cache.last_stats = centers, stats
+    region = None if since_version is None else cache.changed_since(since_version)
+    return _result(kept, keys, region, grid, box, cache, stats, t0, version)
+
+
+def _refine_blocks(
+    bank: Any,
+    index: FieldIndex,
+    cfg: QueryConfig,
+    grid: mb.Grid,
+    kept: dict,
+    refining: list,
+    stats: MeshStats,
+    unit_s: float | None,
+) -> Generator[None, None, None]:
+    """Refine and colour again the cached triangles of ``refining`` (their fields trained)
+    into ``kept``, in batches of about ``unit_s``."""
+    n, start = FIRST_BATCH_BLOCKS if unit_s is not None else len(refining), 0
+    while start < len(refining):
+        batch = {k: kept[k].refinable() for k in refining[start : start + n]}
+        t0 = time.perf_counter()
+        finish_blocks(bank, index, cfg, grid, batch, None, prior_first=True)
+        elapsed = time.perf_counter() - t0
+        stats.evaluate_s += elapsed
+        kept.update(batch)
+        start += len(batch)
+        if unit_s is not None:
+            n = _next_batch(len(batch), elapsed, unit_s, 1 << 30, elapsed / max(1, len(batch)))
+            yield
+
+
+def _result(
+    kept: dict,
+    keys: list,
+    region: tuple[list, list] | None,
+    grid: mb.Grid,
+    box: np.ndarray | None,
+    cache: MeshCache,
+    stats: MeshStats,
+    t0: float,
+    version: int,
+) -> MeshResult:
+    """The welded mesh of every block, or of the blocks of ``region`` (changed, dropped)."""
     t_weld = time.perf_counter()
-    verts_idx, faces, colors, offsets_m = weld([kept[k] for k in keys])
-    vertices_W = verts_idx * voxel + offsets_m
+    if region is None:
+        order = keys
+        verts_idx, faces, colors, offsets_m, cache.weld_plan = weld(
+            [kept[k] for k in order], cache.weld_plan
+        )
+        plan = cache.weld_plan
+    else:
+        order = sorted(region[0])
+        verts_idx, faces, colors, offsets_m, plan = weld([kept[k] for k in order])
+    vertices_W = verts_idx * grid.voxel_m + offsets_m
+    origin = plan.face_block
     if box is not None:
-        vertices_W, faces, colors = crop(vertices_W, faces, colors, box)
+        vertices_W, faces, colors, origin = crop(vertices_W, faces, colors, box, origin)
     stats.surface_blocks = sum(1 for k in keys if len(kept[k].faces))
     stats.weld_s = time.perf_counter() - t_weld
+    extra: dict[str, Any] = {}
+    if region is not None:
+        blocks = np.asarray(sorted(set(region[0]) | set(region[1])), np.int64).reshape(-1, 3)
+        with_faces = [k for k in order if len(kept[k].faces)]
+        row = {k: i for i, k in enumerate(map(tuple, blocks.tolist()))}
+        extra = {
+            "region_blocks": blocks,
+            "block_size_m": grid.block_m,
+            "face_blocks": np.array([row[k] for k in with_faces], np.int32)[origin],
+        }
     return MeshResult(
         vertices_W=vertices_W.astype(np.float32),
         faces=faces.astype(np.int32),
         colors=colors,
         extract_s=time.perf_counter() - t0,
         timings=stats.timings(),
+        map_version=version,
+        **extra,
     )
 
 
@@ -240,8 +268,10 @@ def _blocks_to_compute(
     cfg: QueryConfig,
     box: np.ndarray | None,
     seen_fn: SeenFn | None,
+    version: int = 0,
 ) -> np.ndarray:
-    """bool [m]: blocks not cached or within reach of a changed field."""
+    """bool [m]: blocks not cached or within reach of a changed field (a cache of other
+    settings is cleared first, at ``version``)."""
     key = (
         grid,
         None if box is None else box.tobytes(),
@@ -254,7 +284,7 @@ def _blocks_to_compute(
         cfg.mesh_prior_first,
     )
     if cache.key != key:
-        cache.clear()
+        cache.clear(version)
         cache.key = key
     todo = np.array([tuple(int(v) for v in b) not in cache.blocks for b in blocks], bool)
     changed = dirty | (set(centers) ^ set(cache.centers_W))
@@ -265,109 +295,25 @@ def _blocks_to_compute(
     }
     if todo.all():  # a first extraction (or after a clear): nothing to reuse
         return todo
-    pts = [cache.centers_W[i] for i in changed if i in cache.centers_W]
-    pts += [centers[i] for i in changed if i in centers]
-    if pts and len(blocks):
-        reach = float(bank.radius_m) + skip_distance_m(cfg)
-        todo |= mb.blocks_near(grid, blocks, np.asarray(pts, np.float64), reach)
-    return todo
+    return todo | _blocks_near(cache, changed, grid, blocks, centers, bank, cfg)
 
 
-def _query_unique(
-    bank: Any,
-    index: FieldIndex,
-    cfg: QueryConfig,
-    idx: np.ndarray,
-    spacing_m: float,
-    seen: Callable[[torch.Tensor], torch.Tensor] | None = None,
-    prior_only: bool = False,
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """SDF (metres, NaN = unobserved) at unique lattice indices: (unique idx, sdf, inverse).
-
-    Unseen samples are evaluated too and masked on the device, so that the answer comes back
-    in one read (issue 17; the coarse pass, the only one with ``seen``, has few samples).
-    """
-    lo = idx.min(0)
-    extent = idx.max(0) - lo + 1
-    flat, inverse = np.unique(mb.encode(idx, lo, extent), return_inverse=True)
-    uniq = np.stack(np.unravel_index(flat, tuple(int(e) for e in extent)), 1) + lo
-    p_W = upload(torch.from_numpy((uniq * spacing_m).astype(np.float32)), bank.device)
-    out = blend(bank, index, p_W, cfg, prior_only=prior_only)
-    ok = out.observed if seen is None else out.observed & seen(p_W)
-    # NaN = unobserved (outside every field, or unseen): no surface there
-    s = torch.where(ok, out.s * float(bank.truncation_m), torch.nan)
-    return uniq, read_back(s), inverse.reshape(-1)
-
-
-def _compute_blocks(
-    bank: Any,
-    index: FieldIndex,
-    cfg: QueryConfig,
+def _blocks_near(
+    cache: MeshCache,
+    fields: set[int],
     grid: mb.Grid,
     blocks: np.ndarray,
-    stats: MeshStats,
-    seen_fn: SeenFn | None = None,
-    prior_first: bool = False,
-    cells: tuple[np.ndarray, int] | None = None,
-) -> dict[tuple[int, int, int], Block]:
-    """Coarse pass, fine evaluation and marching cubes of the given blocks (on the prior alone
-    with ``prior_first``, then refined onto prior + network in ``finish_blocks``; ``cells``:
-    the blocks' cell masks near the prior's surface and voxels per cell edge)."""
-    n = grid.cells + 1
-    out: dict[tuple[int, int, int], Block] = {}
-    if len(blocks) == 0:
-        return out
-    volumes = None
-    t0 = time.perf_counter()
-    if prior_first:
-        masks, sub = cells if cells is not None else (None, None)
-        volumes = prior_block_volumes(bank, index, cfg, grid, blocks, masks, sub)
-    if volumes is not None:  # the prior on the whole lattice is cheaper than a coarse pass
-        stats.fine_points += volumes.size
-        t1 = time.perf_counter()
-        for b, volume in zip(blocks, volumes, strict=True):
-            out[tuple(int(v) for v in b)] = march(volume, b, grid)
-        t2 = time.perf_counter()
-        finish_blocks(bank, index, cfg, grid, out, seen_fn, prior_first)
-        stats.evaluate_s += (t1 - t0) + (time.perf_counter() - t2)
-        stats.march_s += t2 - t1
-        return out
-    nc3 = grid.coarse_per_block + 3
-    if grid.factor > 1:
-        cidx = np.concatenate([mb.coarse_indices(grid, b) for b in blocks])
-        margin = float(bank.truncation_m) + grid.factor * grid.voxel_m * 0.87
-        seen = None if seen_fn is None else (lambda p: seen_fn(p, margin))
-        spacing = grid.factor * grid.voxel_m
-        _, csdf, cinv = _query_unique(bank, index, cfg, cidx, spacing, seen, prior_first)
-        stats.coarse_points += len(csdf)
-        coarse = csdf[cinv].reshape(len(blocks), nc3, nc3, nc3)
-    plans, fidx = [], []
-    for j, b in enumerate(blocks):
-        if grid.factor > 1:
-            needed, volume = mb.fine_plan(grid, coarse[j])
-        else:
-            needed, volume = np.ones((n, n, n), bool), np.zeros((n, n, n), np.float32)
-        local = np.argwhere(needed)
-        plans.append((volume, local))
-        fidx.append(mb.fine_indices(grid, b, local))
-    allf = np.concatenate(fidx) if fidx else np.empty((0, 3), np.int64)
-    fvals = np.empty(0, np.float32)
-    if len(allf):
-        _, fsdf, finv = _query_unique(bank, index, cfg, allf, grid.voxel_m, None, prior_first)
-        stats.fine_points += len(fsdf)
-        fvals = fsdf[finv]
-    start = 0
-    t1 = time.perf_counter()
-    for b, (volume, local) in zip(blocks, plans, strict=True):
-        vals = fvals[start : start + len(local)]
-        start += len(local)
-        volume[local[:, 0], local[:, 1], local[:, 2]] = vals
-        out[tuple(int(v) for v in b)] = march(volume, b, grid)
-    t2 = time.perf_counter()
-    finish_blocks(bank, index, cfg, grid, out, seen_fn, prior_first)
-    stats.evaluate_s += (t1 - t0) + (time.perf_counter() - t2)
-    stats.march_s += t2 - t1
-    return out
+    centers: dict[int, np.ndarray],
+    bank: Any,
+    cfg: QueryConfig,
+) -> np.ndarray:
+    """bool [m]: blocks within reach of ``fields`` (at their old and new centres)."""
+    pts = [cache.centers_W[i] for i in fields if i in cache.centers_W]
+    pts += [centers[i] for i in fields if i in centers]
+    if not pts or not len(blocks):
+        return np.zeros(len(blocks), bool)
+    reach = float(bank.radius_m) + skip_distance_m(cfg)
+    return mb.blocks_near(grid, blocks, np.asarray(pts, np.float64), reach)
 
 
 def mesh_to_bytes(mesh: MeshResult, fmt: str = "ply") -> bytes:

@@ -124,6 +124,23 @@ def blocks_near(
     return near
 
 
+def blocks_meeting(
+    grid: Grid, blocks: np.ndarray, boxes: np.ndarray, margin_m: float
+) -> np.ndarray:
+    """bool ``[m]``: blocks that meet any world box ``[k, 2, 3]`` (min, max) grown by
+    ``margin_m``."""
+    if not len(blocks) or not len(boxes):
+        return np.zeros(len(blocks), bool)
+    lo = blocks.astype(np.float64) * grid.block_m  # [m, 3]
+    hi = lo + grid.block_m
+    out = np.zeros(len(blocks), bool)
+    for start in range(0, len(boxes), 256):  # [256, m, 3] at a time
+        part = boxes[start : start + 256]
+        meet = (lo[None] <= part[:, None, 1] + margin_m) & (hi[None] >= part[:, None, 0] - margin_m)
+        out |= meet.all(-1).any(0)
+    return out
+
+
 def coarse_indices(grid: Grid, block: np.ndarray) -> np.ndarray:
     """int64 [(nc+3)^3, 3] global coarse sample indices of a block with a one-sample halo."""
     nc = grid.coarse_per_block

@@ -34,6 +34,12 @@ def surface_reach_m(bank: Any) -> float:
     return max(float(bank.prior.spacing_m), 0.5 * float(bank.truncation_m))
 
 
+def prior_margin_m(bank: Any, grid: mb.Grid) -> float:
+    """How far a change of a prior's grid values reaches into the mesh: a trilinear cell,
+    the reach of the surface search (``surface_reach_m``) and a voxel of the lattice."""
+    return float(bank.prior.spacing_m) + surface_reach_m(bank) + grid.voxel_m
+
+
 def prior_surface_blocks(
     bank: Any, grid: mb.Grid, field_ids: torch.Tensor, bounds: np.ndarray | None
 ) -> tuple[np.ndarray, np.ndarray | None, int]:

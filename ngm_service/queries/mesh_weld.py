@@ -15,6 +15,7 @@ from ngm_service.map.neighbours import FieldIndex
 from ngm_service.queries import mesh_blocks as mb
 from ngm_service.queries.blend import blend, nearest_fields
 from ngm_service.queries.config import QueryConfig
+from ngm_service.queries.mesh_cache import WeldPlan, new_geometry_id
 from ngm_service.queries.mesh_prior import prior_gradient
 from ngm_service.queries.sdf import color_uint8
 
@@ -27,6 +28,11 @@ class Block:
     faces: np.ndarray  # int64 [F, 3]
     colors: np.ndarray  # uint8 [V, 3]
     offsets_m: np.ndarray | None = None  # float32 [V, 3] refinement off the lattice edge
+    geometry: int = 0  # id of its marched triangles (mesh_cache.new_geometry_id; 0: none)
+
+    def refinable(self) -> Block:
+        """The same triangles, to be refined and coloured again (``finish_blocks``)."""
+        return Block(self.verts_idx, self.faces, self.colors.copy(), None, self.geometry)
 
 
 def march(volume: np.ndarray, block: np.ndarray, grid: mb.Grid) -> Block:
@@ -50,7 +56,8 @@ def march(volume: np.ndarray, block: np.ndarray, grid: mb.Grid) -> Block:
     if len(faces) == 0:
         return empty
     verts_idx = verts.astype(np.float64) + block[None, :].astype(np.float64) * grid.cells
-    return Block(verts_idx, faces.astype(np.int64), np.empty((len(verts), 3), np.uint8))
+    colors = np.empty((len(verts), 3), np.uint8)
+    return Block(verts_idx, faces.astype(np.int64), colors, None, new_geometry_id())
 
 
 def _whole_cubes(observed: np.ndarray) -> np.ndarray:
@@ -144,6 +151,7 @@ def drop_unseen(block: Block, seen: np.ndarray) -> None:
     if block.offsets_m is not None:
         block.offsets_m = block.offsets_m[used]
     block.faces = remap[faces]
+    block.geometry = new_geometry_id()  # other triangles now
 
 
 def _edge_keys(verts_idx: np.ndarray) -> np.ndarray:
@@ -155,20 +163,27 @@ def _edge_keys(verts_idx: np.ndarray) -> np.ndarray:
     return np.concatenate([base, code[:, None]], 1)
 
 
-def weld(blocks: list[Block]) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+def weld(
+    blocks: list[Block], plan: WeldPlan | None = None
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, WeldPlan]:
     """Concatenate block meshes and merge vertices that lie on the same lattice edge.
+
+    Args:
+        blocks: The blocks, in a fixed order.
+        plan: The weld of an earlier call; reused when the blocks' triangles are the same
+            (``Block.geometry``), so that only the offsets and colours are gathered again.
 
     Returns:
         Lattice coordinates ``[V, 3]``, faces, colours and refinement offsets (metres) of the
-        welded vertices.
+        welded vertices, and the plan.
     """
     blocks = [b for b in blocks if len(b.faces)]
+    geometry = tuple(b.geometry for b in blocks)
+    if plan is None or plan.geometry != geometry or not all(geometry):
+        plan = _plan(blocks, geometry)
     if not blocks:
-        e = np.empty((0, 3))
-        return e, np.empty((0, 3), np.int64), np.empty((0, 3), np.uint8), e.astype(np.float32)
-    offsets = np.cumsum([0] + [len(b.verts_idx) for b in blocks])
-    verts = np.concatenate([b.verts_idx for b in blocks])
-    faces = np.concatenate([b.faces + o for b, o in zip(blocks, offsets[:-1], strict=True)])
+        e = np.empty((0, 3), np.float32)
+        return plan.verts_idx, plan.faces, np.empty((0, 3), np.uint8), e, plan
     colors = np.concatenate([b.colors for b in blocks])
     offsets = np.concatenate(
         [
@@ -176,6 +191,16 @@ def weld(blocks: list[Block]) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.nd
             for b in blocks
         ]
     )
+    return plan.verts_idx, plan.faces, colors[plan.first], offsets[plan.first], plan
+
+
+def _plan(blocks: list[Block], geometry: tuple) -> WeldPlan:
+    if not blocks:
+        none = np.empty(0, np.int64)
+        return WeldPlan(geometry, np.empty((0, 3)), np.empty((0, 3), np.int64), none, none)
+    offsets = np.cumsum([0] + [len(b.verts_idx) for b in blocks])
+    verts = np.concatenate([b.verts_idx for b in blocks])
+    faces = np.concatenate([b.faces + o for b, o in zip(blocks, offsets[:-1], strict=True)])
     keys = _edge_keys(verts)
     lo = keys[:, :3].min(0)
     extent = keys[:, :3].max(0) - lo + 1
@@ -185,19 +210,27 @@ def weld(blocks: list[Block]) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.nd
     good = (
         (faces[:, 0] != faces[:, 1]) & (faces[:, 1] != faces[:, 2]) & (faces[:, 0] != faces[:, 2])
     )
-    return verts[first], faces[good], colors[first], offsets[first]
+    origin = np.repeat(np.arange(len(blocks)), [len(b.faces) for b in blocks])[good]
+    return WeldPlan(geometry, verts[first], faces[good], first, origin)
 
 
 def crop(
-    vertices_W: np.ndarray, faces: np.ndarray, colors: np.ndarray, box: np.ndarray
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Drop faces with a vertex outside the box and the vertices no face uses."""
+    vertices_W: np.ndarray,
+    faces: np.ndarray,
+    colors: np.ndarray,
+    box: np.ndarray,
+    face_data: np.ndarray | None = None,
+) -> tuple[np.ndarray, ...]:
+    """Drop faces with a vertex outside the box and the vertices no face uses (and the
+    dropped faces' rows of ``face_data``, returned fourth when given)."""
     inside = np.all((vertices_W >= box[0]) & (vertices_W <= box[1]), 1)
-    faces = faces[inside[faces].all(1)]
+    keep = inside[faces].all(1)
+    faces = faces[keep]
     used = np.zeros(len(vertices_W), bool)
     used[faces.reshape(-1)] = True
     remap = np.cumsum(used) - 1
-    return vertices_W[used], remap[faces], colors[used]
+    out = (vertices_W[used], remap[faces], colors[used])
+    return out if face_data is None else (*out, face_data[keep])
 
 
 def mesh_to_bytes(mesh: MeshResult, fmt: str = "ply") -> bytes:

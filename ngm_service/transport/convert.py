@@ -91,7 +91,7 @@ def points_from_wire(msg: SdfRequest) -> np.ndarray:
 
 
 def mesh_args_from_wire(msg: MeshRequest) -> tuple[float, Bounds | None]:
-    """(voxel_size_m, bounds) of a ``MeshRequest``."""
+    """(voxel_size_m, bounds) of a ``MeshRequest`` (its ``since_version`` is read as is)."""
     if msg.bounds_min is None or msg.bounds_max is None:
         return msg.voxel_size_m, None
     lo, hi = msg.bounds_min, msg.bounds_max
@@ -125,10 +125,22 @@ def mesh_to_wire(res: MeshResult, fmt: str, data: bytes | None, map_version: int
         colors=_arr(res.colors, np.uint8) if arrays and res.colors is not None else None,
         num_vertices=len(res.vertices_W),
         num_faces=len(res.faces),
-        map_version=map_version,
+        map_version=map_version if res.map_version is None else res.map_version,
         extract_s=max(0.0, float(res.extract_s)),
         timings={k: max(0.0, float(v)) for k, v in res.timings.items()},
+        **_region(res),
     )
+
+
+def _region(res: MeshResult) -> dict[str, Any]:
+    """The changed-region fields of a ``MeshReply`` (none for a whole mesh)."""
+    if res.region_blocks is None:
+        return {}
+    return {
+        "region_blocks": _arr(res.region_blocks, np.int32),
+        "block_size_m": float(res.block_size_m or 0.0),
+        "face_blocks": _arr(res.face_blocks, np.int32),
+    }
 
 
 def render_to_wire(res: RenderResult, outputs: list[str], map_version: int) -> RenderReply:

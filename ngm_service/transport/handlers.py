@@ -137,7 +137,9 @@ class Handlers:
         msg = decode(payload, MeshRequest)
         voxel_size_m, bounds = convert.mesh_args_from_wire(msg)
         timeout_s = self.info.slow_timeout_s
-        cmd = ExtractMesh(voxel_size_m, bounds, deadline_s=self._deadline(timeout_s))
+        cmd = ExtractMesh(
+            voxel_size_m, bounds, msg.since_version, deadline_s=self._deadline(timeout_s)
+        )
         result = self.engine.call(cmd, timeout_s)
         t0 = time.perf_counter()
         data = None if msg.format == "arrays" else self.engine.encode_mesh(result, msg.format)

@@ -96,6 +96,12 @@ class MeshRequest(WireMessage):
     format: Literal["ply", "glb", "arrays"] = "ply"
     """Reply as a PLY file, a GLB file, or raw arrays."""
 
+    since_version: NonNegInt | None = None
+    """Only what changed after this map version (a viewer's changed-region mesh: pass the
+    ``map_version`` of the last reply): the reply's ``region_blocks`` lists the blocks whose
+    triangles changed or went, and holds their triangles only. The service answers a whole
+    mesh (no ``region_blocks``) when it cannot tell what changed since then."""
+
     @model_validator(mode="after")
     def _check_bounds(self) -> MeshRequest:
         lo, hi = self.bounds_min, self.bounds_max
@@ -140,6 +146,18 @@ class MeshReply(WireMessage):
     extract_s: NonNegFloat
     """Extraction time, seconds."""
 
+    region_blocks: Annotated[NDArrayMsg, _spec("<i4", "B", 3)] | None = None
+    """With ``since_version``: the blocks (integer indices, block ``b`` spans
+    ``[b, b + 1) * block_size_m`` in world metres) whose triangles changed since then; the
+    triangles of the reply replace whatever a client had in them, and a block without any
+    is empty now. None: a whole mesh."""
+
+    block_size_m: Annotated[float, Field(gt=0, allow_inf_nan=False)] | None = None
+    """Edge of a block of ``region_blocks``, metres."""
+
+    face_blocks: Annotated[NDArrayMsg, _spec("<i4", "F")] | None = None
+    """Row of ``region_blocks`` each triangle belongs to (set with ``region_blocks``)."""
+
     timings: dict[Annotated[str, Field(max_length=32)], NonNegFloat] = Field(
         default={}, max_length=16
     )
@@ -151,13 +169,18 @@ class MeshReply(WireMessage):
 
     @model_validator(mode="after")
     def _check_payload(self) -> MeshReply:
+        self._check_arrays()
+        self._check_region()
+        return self
+
+    def _check_arrays(self) -> None:
         if self.format != "arrays":
             if self.data is None:
                 raise field_error("data", f"required when format is {self.format!r}")
             for name in ("vertices", "faces", "colors"):
                 if getattr(self, name) is not None:
                     raise field_error(name, f"must be null when format is {self.format!r}")
-            return self
+            return
         if self.data is not None:
             raise field_error("data", "must be null when format is 'arrays'")
         if self.vertices is None or self.faces is None:
@@ -172,7 +195,15 @@ class MeshReply(WireMessage):
         faces = self.faces.to_numpy()
         if faces.size and (int(faces.min()) < 0 or int(faces.max()) >= V):
             raise field_error("faces", f"indices must lie in [0, {V})")
-        return self
+
+    def _check_region(self) -> None:
+        region = (self.region_blocks, self.block_size_m, self.face_blocks)
+        if any(r is not None for r in region) and any(r is None for r in region):
+            raise field_error("region_blocks", "set with block_size_m and face_blocks, or none")
+        if self.face_blocks is not None and self.face_blocks.shape[0] != self.num_faces:
+            raise field_error(
+                "face_blocks", f"has {self.face_blocks.shape[0]} rows for {self.num_faces} faces"
+            )
 
 
 class RenderRequest(WireMessage):

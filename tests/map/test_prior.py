@@ -139,7 +139,7 @@ def test_numba_fusion_equals_the_torch_reference(color: bool) -> None:
     a, b = prior(0.1, color, 3), prior(0.1, color, 3)
     for _ in range(3):  # running averages over several observations
         T_C_F = prior_fusion.invert_se3_np(T_W_C)[None] @ T_W_F.double().numpy()
-        ha = prior_fusion._fuse_numba(a, ids, T_C_F, k, depth, rgb, TAU, (0.05, 10.0))
+        ha, _changed = prior_fusion._fuse_numba(a, ids, T_C_F, k, depth, rgb, TAU, (0.05, 10.0))
         hb = prior_fusion.fuse_torch(b, ids, T_C_F, k, depth, rgb, TAU, (0.05, 10.0))
         np.testing.assert_array_equal(ha, hb)
         depth = depth * 1.01
@@ -177,6 +177,35 @@ def test_repair_keyframe_by_keyframe_equals_field_by_field() -> None:
     for name in ("tsdf", "weight", "rgb", "color_weight"):
         assert torch.equal(getattr(a, name), getattr(b, name)), name
     assert {s: sorted(c) for s, c in a.contributors.items()} == {0: [0, 1], 1: [0, 2], 2: [0, 1, 2]}
+
+
+def test_fusion_reports_boxes_around_every_value_it_changed() -> None:
+    """The changed blocks of the numba kernel, as world boxes, hold every grid point whose
+    s, observed flag or colour changed, and not much more (the mesh marches only there)."""
+    pytest.importorskip("numba")
+    T_W_C, k, depth, rgb = wall_keyframe()
+    p = prior(0.05, True, 2)
+    ids = torch.tensor([0, 1])
+    T_W_F = torch.eye(4).repeat(2, 1, 1)
+    T_W_F[:, :3, 3] = torch.tensor([[0.0, 0.0, 1.5], [0.6, 0.0, 1.2]])
+    prior_fusion.fuse_keyframe(p, ids, T_W_F, T_W_C, k, depth, rgb, TAU, (0.05, 10.0))
+    before = [t.clone() for t in (p.tsdf, p.weight, p.rgb)]
+    boxes: list[np.ndarray] = []
+    nearer = depth.copy()
+    nearer[:, : k.width // 3] -= 0.04  # a third of the wall seen 4 cm nearer
+    prior_fusion.fuse_keyframe(p, ids, T_W_F, T_W_C, k, nearer, rgb, TAU, (0.05, 10.0), 1, boxes)
+    changed = (p.tsdf != before[0]) | (p.weight != before[1]) & (before[1] == 0)
+    changed |= (p.rgb != before[2]).any(-1)
+    grid = prior_fusion.grid_points_F(p).double()  # [n^3, 3] field frame
+    box = np.concatenate(boxes)
+    assert len(box) > 0
+    for slot in range(2):
+        pts = (grid[changed[slot]] + T_W_F[slot, :3, 3].double()).numpy()
+        assert len(pts) > 0
+        inside = (pts[:, None] >= box[None, :, 0] - 1e-6) & (pts[:, None] <= box[None, :, 1] + 1e-6)
+        assert inside.all(-1).any(1).all(), f"slot {slot}: a changed point outside every box"
+    volume = np.prod(box[:, 1] - box[:, 0], axis=1).sum()
+    assert volume < 0.5 * 2 * 8.0, "only the blocks that changed, not the whole cubes"
 
 
 def test_fields_in_view_keeps_what_the_frustum_meets() -> None:

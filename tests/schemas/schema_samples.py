@@ -94,7 +94,12 @@ def samples() -> dict[str, WireMessage]:
             color=np.array([[255, 0, 0], [0, 0, 0]], dtype=np.uint8),
             map_version=9,
         ),
-        MeshRequest(voxel_size_m=0.05, bounds_min=[-1.0, -1.0, -1.0], bounds_max=[1.0, 1.0, 1.0]),
+        MeshRequest(
+            voxel_size_m=0.05,
+            bounds_min=[-1.0, -1.0, -1.0],
+            bounds_max=[1.0, 1.0, 1.0],
+            since_version=7,
+        ),
         MeshReply(
             format="arrays",
             vertices=tri,
@@ -104,6 +109,10 @@ def samples() -> dict[str, WireMessage]:
             num_faces=1,
             map_version=9,
             extract_s=0.125,
+            region_blocks=np.array([[0, 0, 0], [1, 0, 0]], dtype=np.int32),
+            block_size_m=0.64,
+            face_blocks=np.array([0], dtype=np.int32),
+            timings={"evaluate_s": 0.1, "march_s": 0.02},
         ),
         RenderRequest(T_W_C=pose(), intrinsics=intrinsics(), outputs=["rgb", "depth", "normals"]),
         RenderReply(
