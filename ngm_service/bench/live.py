@@ -181,11 +181,39 @@ def stream_through_service(sc: LiveScenario, ngm: Any, args: argparse.Namespace,
         f"settled mesh: {mesh_settled.num_vertices} vertices in {settled_s:.1f} s "
         f"({_parts(mesh_settled, settled_s)})"
     )
+    region = region_after_one_keyframe(sc, ngm, mesh_settled.map_version)
+    log(
+        f"one keyframe more, then the changed region: {region['region_blocks']} blocks, "
+        f"{region['region_faces']} faces in {region['region_mesh_s']:.2f} s"
+    )
     return {
         "stats": stats,
         "status_end": st_end,
         "status_settled": st_settled,
         "meshes": {"end_": (mesh_end, end_s), "settled_": (mesh_settled, settled_s)},
+        "region": region,
+    }
+
+
+def region_after_one_keyframe(sc: LiveScenario, ngm: Any, since_version: int) -> dict[str, Any]:
+    """A viewer's refresh: one keyframe more (the stream's middle keyframe seen again, under a
+    new id, at its final pose) while training goes on, then the mesh of what changed since
+    ``since_version`` (the settled mesh's); its round trip, size and breakdown."""
+    kf = sc.keyframes[len(sc.keyframes) // 2]
+    T_W_C = (sc.final_poses or {}).get(kf.keyframe_id, kf.frame.T_W_C)
+    new_id = max(k.keyframe_id for k in sc.keyframes) + 1
+    f = kf.frame
+    ngm.add_keyframe(new_id, f.rgb, f.depth_m, f.intrinsics, T_W_C)
+    t0 = time.perf_counter()
+    mesh = ngm.mesh(
+        MESH_VOXEL_M, format="arrays", since_version=since_version, timeout_s=MESH_TIMEOUT_S
+    )
+    round_trip = time.perf_counter() - t0
+    return {
+        "region_mesh_s": round_trip,
+        "region_blocks": None if mesh.region_blocks is None else len(mesh.region_blocks),
+        "region_faces": mesh.num_faces,
+        "region_mesh_timings": mesh_breakdown(mesh.timings, round_trip),
     }
 
 
@@ -281,6 +309,7 @@ def _record(args: Any, sc: LiveScenario, run: dict, ready: Any, evaluate: Any) -
         rec[f"{prefix}mesh_extract_s"] = mesh.extract_s
         rec[f"{prefix}mesh_timings"] = mesh_breakdown(mesh.timings, round_trip_s)
         rec[f"{prefix}vertices"] = mesh.num_vertices
+    rec.update(run["region"])
     rec.update(_status_fields(st_end, "end_"))
     rec.update(_status_fields(st_set, "settled_"))
     rec["fields"] = st_set.fields

@@ -203,11 +203,14 @@ def run_kernel(what: str, kernel: Any, *args: Any) -> bool:
     return True
 
 
-def prior_sample(prior: Any, field: Any, u: Any, with_color: bool = True) -> tuple | None:
+def prior_sample(
+    prior: Any, field: Any, u: Any, with_color: bool = True, valid: Any = None
+) -> tuple | None:
     """``FieldPrior.sample`` of CPU tensors without autograd by the numba kernel: ``(s [P],
     rgb [P, 3], coverage [P])`` float32 tensors, or None where the torch path serves (not
     compiled, loading, or inputs it must not read). ``with_color=False`` leaves the colour
-    at ``NO_DATA_RGB`` (the coverage pass of a query reads only the coverage)."""
+    at ``NO_DATA_RGB`` (an SDF query reads none); ``valid`` (bool ``[P]``): only those pairs
+    are read, the others have no data."""
     import torch
 
     nk = ready()
@@ -220,6 +223,8 @@ def prior_sample(prior: Any, field: Any, u: Any, with_color: bool = True) -> tup
     pts = _arg(u.detach().numpy(), np.float32).reshape(-1, 3)
     if pts.shape[0] != P or (P and not 0 <= f.min() <= f.max() < prior.capacity):
         return None  # the kernel reads without bounds checks
+    if valid is not None:
+        f = np.where(valid.numpy().reshape(-1), f, -1)
     s, col, cov = np.empty(P, np.float32), np.empty((P, 3), np.float32), np.empty(P, np.float32)
     color = bool(prior.color and with_color)
     one = np.zeros(1, np.uint8)

@@ -245,7 +245,9 @@ class FieldBank:
         u = self.to_unit_cube(field_ids, p_W)
         shift = self.shift.index_select(0, field_ids)
         feat = self.encoding.encode(u, params["table"], shift, compile_new_shapes)
-        h = torch.relu(torch.baddbmm(params["b1"][:, :, None], params["w1"], feat))
+        # bias added in place: baddbmm would expand it into a copy of h first (autograd
+        # keeps bmm's inputs, not its output, so the in-place add and relu are safe)
+        h = torch.bmm(params["w1"], feat).add_(params["b1"][:, :, None]).relu_()
         out = torch.baddbmm(params["b2"][:, :, None], params["w2"], h).transpose(1, 2)
         if self.prior is None:
             return (out, torch.ones_like(out[..., 3])) if with_coverage else out

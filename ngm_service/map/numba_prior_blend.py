@@ -69,10 +69,11 @@ _SAMPLE_CHUNK = 256
 @njit(parallel=True, nogil=True, boundscheck=False, cache=True)
 def prior_sample(field, u, n, tsdf, weight, rgb, cweight, use_color, s, col, cov):
     """``FieldPrior.sample`` without autograd: the trilinear prior of ``field[p]`` at unit-cube
-    point ``u[p]`` in one pass (the weights once for SDF and colour, no temporaries).
+    point ``u[p]`` in one pass (the weights once for SDF and colour, no temporaries); a pair
+    of field -1 is not read (no data there: coverage 0).
 
     Args:
-        field: int64 ``[P]`` slots; u: float32 ``[P, 3]``; n: grid points per axis.
+        field: int64 ``[P]`` slots (-1: skip); u: float32 ``[P, 3]``; n: grid points per axis.
         tsdf, weight, rgb, cweight: the flat grids (``rgb``/``cweight`` unread without
             ``use_color``).
         s, col, cov: float32 ``[P]``, ``[P, 3]``, ``[P]`` written (as ``sample`` returns).
@@ -81,6 +82,10 @@ def prior_sample(field, u, n, tsdf, weight, rgb, cweight, use_color, s, col, cov
     for c in prange((P + _SAMPLE_CHUNK - 1) // _SAMPLE_CHUNK):
         pv = np.empty(4, np.float32)
         for p in range(c * _SAMPLE_CHUNK, min(P, (c + 1) * _SAMPLE_CHUNK)):
+            if field[p] < 0:
+                cov[p], s[p] = _F32(0.0), NO_DATA_S
+                col[p, 0], col[p, 1], col[p, 2] = NO_DATA_RGB, NO_DATA_RGB, NO_DATA_RGB
+                continue
             cov[p] = prior_at(u[p, 0], u[p, 1], u[p, 2], field[p], n, tsdf, weight, rgb,
                               cweight, use_color, pv)  # fmt: skip
             col[p, 0], col[p, 1], col[p, 2], s[p] = pv[0], pv[1], pv[2], pv[3]

@@ -124,22 +124,27 @@ def _bucket_args(
     bank: FieldBank, field: Tensor, p_W: Tensor
 ) -> Iterator[tuple[int, tuple[Tensor, Tensor, Tensor], Tensor]]:
     """Per encoding call: the count of real pairs, ``(u, table, shift)`` and ``base`` as
-    :meth:`Encoding.encode` takes them (the last bucket padded)."""
+    :meth:`Encoding.encode` takes them (the last bucket padded by repeating its last pair: a
+    valid point of a valid field). Each bucket's poses and shifts are gathered straight into
+    the layout the index maths reads (``[3, b]`` and ``[L, 3, b]``), not for all pairs first
+    and copied out bucket by bucket."""
     table, base = _tables_and_base(bank, field)
-    T = bank.T_W_F.index_select(0, field)  # [P, 4, 4]
-    # u = R^T (p - t) / (2 r) + 1/2, built as [3, P] rows so the index maths reads
-    # each coordinate contiguously.
-    u3 = torch.einsum("pji,pj->ip", T[:, :3, :3], p_W - T[:, :3, 3])
-    u3 = u3 * (0.5 / bank.radius_m) + 0.5
-    shift = bank.shift.index_select(0, field).permute(1, 2, 0)  # [L, 3, P]
+    scale = 0.5 / bank.radius_m
     for start, stop, size in bucket_chunks(field.shape[0]):
+        f_b, p_b, base_b = field[start:stop], p_W[start:stop], base[start:stop]
         pad = size - (stop - start)
-        u_b, sh_b, base_b = u3[:, start:stop], shift[..., start:stop], base[start:stop]
-        if pad:  # repeat the last pair: a valid point of a valid field
-            u_b = torch.cat([u_b, u_b[:, -1:].expand(3, pad)], dim=1)
-            sh_b = torch.cat([sh_b, sh_b[..., -1:].expand(*sh_b.shape[:2], pad)], dim=2)
+        if pad:
+            f_b = torch.cat([f_b, f_b[-1:].expand(pad)])
+            p_b = torch.cat([p_b, p_b[-1:].expand(pad, 3)])
             base_b = torch.cat([base_b, base_b[-1:].expand(pad)])
-        args = (u_b.contiguous()[None].transpose(1, 2), table, sh_b.contiguous()[None])
+        T = bank.T_W_F.index_select(0, f_b)  # [b, 4, 4]
+        # u = R^T (p - t) / (2 r) + 1/2 as [3, b] rows: the index maths reads each
+        # coordinate contiguously
+        u3 = torch.einsum("pji,pj->ip", T[:, :3, :3], p_b - T[:, :3, 3]) * scale + 0.5
+        # whole rows (a [L, 3] shift per pair, one cache line), then the [L, 3, b] layout
+        sh_b = bank.shift.index_select(0, f_b).permute(1, 2, 0)
+        # the compiled kernel's signature includes strides: the same layout every call
+        args = (u3.contiguous()[None].transpose(1, 2), table, sh_b.contiguous()[None])
         yield stop - start, args, base_b[None]
 
 
@@ -157,9 +162,12 @@ def mlp_pairs(bank: FieldBank, field_sorted: Tensor, feat: Tensor, n_fields: int
     of at most ``n_fields`` distinct fields; rows laid out on the device)."""
     slot, row_field, n = mlp_layout(field_sorted, n_fields, int(bank.capacity))
     R, D = row_field.shape[0], feat.shape[0]
-    x = feat.new_zeros((D, R * n)).index_copy_(1, slot, feat).view(D, R, n).transpose(0, 1)
+    x = feat.new_zeros((D, R * n)).index_copy_(1, slot, feat).view(D, R, n)
     p = bank.params
-    h = torch.relu(torch.baddbmm(p["b1"][row_field, :, None], p["w1"][row_field], x))
+    # the rows' features stay [D, R, n] (a bmm of the [R, D, n] view would copy them) and
+    # the bias is added in place (baddbmm expands it into a copy of h first)
+    h = torch.einsum("rhd,drn->rhn", p["w1"][row_field], x)
+    h = h.add_(p["b1"][row_field, :, None]).relu_()
     out = torch.baddbmm(p["b2"][row_field, :, None], p["w2"][row_field], h)  # [R, 4, n]
     return out.transpose(1, 2).reshape(R * n, -1).index_select(0, slot)
 
@@ -228,13 +236,18 @@ def unit_cube_pairs(bank: FieldBank, field: Tensor, p_W: Tensor) -> Tensor:
 
 
 def prior_values(
-    bank: FieldBank, field: Tensor, p_W: Tensor, with_color: bool = True
+    bank: FieldBank,
+    field: Tensor,
+    p_W: Tensor,
+    with_color: bool = True,
+    valid: Tensor | None = None,
 ) -> tuple[Tensor, Tensor]:
     """The prior of field ``field[i]`` at ``p_W[i]``: ``(r, g, b, s) [P, 4]`` and its
-    coverage ``[P]`` (``with_color=False``: the colour is not read, left at no data)."""
+    coverage ``[P]`` (``with_color=False``: the colour is not read, left at no data;
+    ``valid``: the pairs to read, the others have none)."""
     field = on(field, bank.device, torch.long)
     u = unit_cube_pairs(bank, field, on(p_W, bank.device, torch.float32))
-    s, rgb, cov = bank.prior.sample(field, u, with_color=with_color)
+    s, rgb, cov = bank.prior.sample(field, u, with_color=with_color, valid=valid)
     return torch.cat([rgb, s[:, None]], dim=1), cov
 
 

@@ -23,6 +23,7 @@ from torch import Tensor
 
 from ngm_service.core.errors import IncompatibleState
 from ngm_service.core.growth import grown
+from ngm_service.core.transfer import on
 from ngm_service.map import cpu_kernels
 from ngm_service.map.config import PriorConfig
 
@@ -126,7 +127,7 @@ class FieldPrior:
 
     # ------------------------------------------------------------- evaluation
     def sample(
-        self, field: Tensor, u: Tensor, with_color: bool = True
+        self, field: Tensor, u: Tensor, with_color: bool = True, valid: Tensor | None = None
     ) -> tuple[Tensor, Tensor, Tensor]:
         """Prior at points given in each field's unit cube (``u = p_F / (2 r) + 1/2``).
 
@@ -140,16 +141,25 @@ class FieldPrior:
             u: ``[P, 3]`` unit-cube coordinates (differentiable).
             with_color: False leaves the colour at ``NO_DATA_RGB`` (callers that read only
                 the coverage or the SDF).
+            valid: bool ``[P]``, the pairs to read; the others have no data (coverage 0).
 
         Returns:
             ``s [P]`` (``NO_DATA_S`` where uncovered), ``rgb [P, 3]`` in [0, 1]
             (``NO_DATA_RGB`` where no colour) and ``coverage [P]`` in [0, 1].
         """
         if self.device.type in KERNEL_ON and not u.requires_grad and u.dtype == torch.float32:
-            done = cpu_kernels.prior_sample(self, field, u, with_color)
+            done = cpu_kernels.prior_sample(self, field, u, with_color, valid)
             if done is not None:
                 return done
-        return self.sample_torch(field, u, with_color)
+        s, rgb, cov = self.sample_torch(field, u, with_color)
+        if valid is None:
+            return s, rgb, cov
+        v = on(valid, s.device)
+        return (
+            torch.where(v, s, NO_DATA_S),
+            torch.where(v[:, None], rgb, NO_DATA_RGB),
+            torch.where(v, cov, 0.0),
+        )
 
     def sample_torch(
         self, field: Tensor, u: Tensor, with_color: bool = True

@@ -182,9 +182,8 @@ def _weigh_by_coverage(
     n, k = ids.shape
     use = (weight > 0) & (ids >= 0) & observed[:, None]
     field = torch.where(use, ids, fill).reshape(-1)
-    prior, cov = prior_values(
-        bank, field, p_W[:, None, :].expand(n, k, 3).reshape(-1, 3), with_color
-    )
+    pts = p_W[:, None, :].expand(n, k, 3).reshape(-1, 3)
+    prior, cov = prior_values(bank, field, pts, with_color, use.reshape(-1))
     out = torch.where(use, weight * cov.reshape(n, k), 0.0)
     return out, observed & (out.sum(1) > 0), prior
 

@@ -77,6 +77,12 @@ def test_live_record_has_every_key_with_sane_values(live_record):
         assert r[f"{p}field_steps_min"] <= r[f"{p}field_steps_median"]
         assert r[f"{p}field_steps_median"] <= max(r[f"{p}iterations"], 0)
     assert r["settled_iterations"] >= r["end_iterations"]
+    for p in ("end_", "settled_", "region_"):  # where each mesh request's time went
+        parts = r[f"{p}mesh_timings"]
+        assert {"queue_s", "evaluate_s", "march_s", "weld_s", "transfer_s"} <= set(parts)
+        assert sum(parts.values()) == pytest.approx(r[f"{p}mesh_s"], rel=0.05, abs=0.02)
+    # one keyframe more: the changed region only, part of the map
+    assert r["region_blocks"] is not None and 0 < r["region_faces"] <= 2 * r["settled_vertices"]
     assert r["map_mib_per_m2"] == pytest.approx(r["field_bank_mb"] / r["gt_area_m2"])
     assert r["stream_s"] == pytest.approx(r["frames"] / RATE, rel=0.25, abs=0.3)
 
