@@ -95,3 +95,4 @@ def _observe_floor(bank: Any, ids: Any, height_m: float) -> None:
         s = ((z_W - height_m) / float(bank.truncation_m)).clamp(-1, 1)
         prior.tsdf[i] = (s * TSDF_SCALE).round().to(torch.int16)
         prior.weight[i] = 1
+    prior.mark_unobserved()

@@ -14,7 +14,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit, prange
 
-from ngm_service.map.prior import NO_DATA_RGB, NO_DATA_S, TSDF_SCALE
+from ngm_service.map.prior import NO_DATA_RGB, NO_DATA_S, TSDF_SCALE, UNOBSERVED
 
 _F32 = np.float32
 _INV_SCALE = _F32(1.0 / TSDF_SCALE)
@@ -46,9 +46,10 @@ def prior_at(u0, u1, u2, f, n, tsdf, weight, rgb, cweight, use_color, out):
         t2 = f2 if d2 else _F32(1.0) - f2
         wt = t0 * t1 * t2
         idx = base + (d0 * n + d1) * n + d2
-        if weight[idx] > 0:
+        t = tsdf[idx]
+        if t != UNOBSERVED:  # (the weight array is not read: one array for the geometry)
             cov += wt
-            acc += wt * (_F32(tsdf[idx]) * _INV_SCALE)
+            acc += wt * (_F32(t) * _INV_SCALE)
         if use_color and cweight[idx] > 0:
             ccov += wt
             r += wt * (_F32(rgb[3 * idx]) * _F32(1.0 / 255.0))

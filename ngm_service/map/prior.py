@@ -1,8 +1,9 @@
 """Explicit TSDF prior of every field: a dense grid in the field's own frame.
 
 Each slot holds ``n^3`` grid points spanning the field's cube ``[-r, r]^3`` (``n = ceil(2 r /
-voxel) + 1``), flat in x-major order: the truncated SDF ``s = SDF / tau`` in [-1, 1] as int16,
-its observation count (uint8, 0 = never observed), and optionally a colour with its own count
+voxel) + 1``), flat in x-major order: the truncated SDF ``s = SDF / tau`` in [-1, 1] as int16
+(``UNOBSERVED`` where never observed), its observation count (uint8, 0 = never observed), and
+optionally a colour with its own count
 (colour is fused near the surface only). Fusion (``map.prior_fusion``) writes them; evaluation
 interpolates trilinearly over the corners that were observed, and reports the *coverage* (the
 interpolation weight of those corners, in [0, 1]): blending weighs each field by it, so a field
@@ -29,6 +30,9 @@ from ngm_service.map.config import PriorConfig
 
 TSDF_SCALE = 32767.0
 """int16 units per unit of s (s = SDF / tau in [-1, 1])."""
+UNOBSERVED = -32768
+"""The tsdf of a grid point never observed (weight 0): a read tests one array, not two
+(the corners of a trilinear read share half as many cache lines; the weight is for fusion)."""
 NO_DATA_S = 1.0
 """Prior s where no corner was observed (free space, as outside every field)."""
 NO_DATA_RGB = 0.5
@@ -93,7 +97,7 @@ class FieldPrior:
             return grown(t, capacity)
 
         # one at a time: each old tensor is released before the next one grows
-        self.tsdf = pad(self.tsdf)
+        self.tsdf = grown(self.tsdf, capacity, UNOBSERVED)
         self.weight = pad(self.weight)
         self.rgb = pad(self.rgb)
         self.color_weight = pad(self.color_weight)
@@ -102,13 +106,18 @@ class FieldPrior:
     def clear(self, ids: Tensor) -> None:
         """Forget everything fused into slots ``ids`` (a new field there)."""
         ids = ids.to(self.device)
-        self.tsdf[ids] = 0
+        self.tsdf[ids] = UNOBSERVED
         self.weight[ids] = 0
         if self.color:
             self.rgb[ids] = 0
             self.color_weight[ids] = 0
         for i in ids.tolist():
             self.contributors.pop(int(i), None)
+
+    def mark_unobserved(self) -> None:
+        """Set the tsdf of every grid point of weight 0 to ``UNOBSERVED`` (after writing the
+        grids directly, as tests and benchmarks do; fusion keeps it so by itself)."""
+        self.tsdf[self.weight == 0] = UNOBSERVED
 
     def note_contributor(self, slot: int, keyframe_id: int, T_F_C: np.ndarray) -> None:
         """Record that keyframe ``keyframe_id``, at ``T_F_C`` from the field, was fused into
@@ -227,6 +236,7 @@ class FieldPrior:
         dev = self.device
         self.tsdf = d["tsdf"].to(dev).clone()
         self.weight = d["weight"].to(dev).clone()
+        self.mark_unobserved()  # a checkpoint of before UNOBSERVED holds 0 there
         self.rgb = d["rgb"].to(dev).clone()
         self.color_weight = d["color_weight"].to(dev).clone()
         self.capacity = int(self.tsdf.shape[0])

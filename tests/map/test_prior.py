@@ -55,6 +55,7 @@ def test_sample_renormalises_over_the_observed_corners() -> None:
     p = prior()
     p.tsdf[0] = int(0.5 * TSDF_SCALE)
     p.weight[0, 0] = 1  # only grid point (0, 0, 0) observed
+    p.mark_unobserved()
     u = torch.tensor([[0.25, 0.5, 0.0]]) / (p.n - 1)  # in the first cell
     s, _, cov = p.sample(torch.zeros(1, dtype=torch.long), u)
     assert cov.item() == pytest.approx(0.75 * 0.5 * 1.0)
@@ -74,6 +75,7 @@ def test_kernel_sample_equals_the_torch_reference(color: bool) -> None:
     g = torch.Generator().manual_seed(1)
     p.tsdf[:] = torch.randint(-32767, 32768, p.tsdf.shape, generator=g).to(torch.int16)
     p.weight[:] = torch.randint(0, 3, p.weight.shape, generator=g).to(torch.uint8)
+    p.mark_unobserved()
     if color:
         p.rgb[:] = torch.randint(0, 256, p.rgb.shape, generator=g).to(torch.uint8)
         p.color_weight[:] = torch.randint(0, 2, p.color_weight.shape, generator=g).to(torch.uint8)
