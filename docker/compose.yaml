@@ -18,6 +18,9 @@ services:
               "--insecure"]
     # exit 70 after a device fault (docs/deployment.md, "Restarts"): restart, the log replays
     restart: on-failure
+    # the final checkpoint may take a while on a big map (engine.stop_timeout_s, 20 s, bounds
+    # it; the log keeps the data): more than Docker's default 10 s before SIGKILL
+    stop_grace_period: 30s
     volumes:
       - ngm-data:/data
       # compiled kernels (numba's are loaded with pickle): mounted by the service only; a new

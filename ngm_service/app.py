@@ -12,6 +12,7 @@ import logging
 import signal
 import sys
 import threading
+import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -20,6 +21,9 @@ from ngm_service.config import NgmSettings
 from ngm_service.process_setup import setup_logging, tune_allocator, use_kernel_cache
 
 logger = logging.getLogger(__name__)
+
+SLOW_STOP_S = 5.0
+"""A shutdown longer than this logs where its time went."""
 
 
 @dataclass
@@ -49,10 +53,19 @@ class RunningService:
 
     def close(self) -> None:
         """Stop accepting, finish in-flight work, checkpoint (with a data dir), close."""
+        t0 = time.monotonic()
         self.server.close()
+        t1 = time.monotonic()
         self.engine.stop()
+        t2 = time.monotonic()
         if self.owns_session:
             self.session.close()
+        t3 = time.monotonic()
+        if t3 - t0 > SLOW_STOP_S:  # where a slow stop went (a supervisor kills at its limit)
+            logger.warning(
+                "shutdown took %.1f s: transport %.1f s, engine %.1f s, session %.1f s",
+                t3 - t0, t1 - t0, t2 - t1, t3 - t2,
+            )  # fmt: skip
 
 
 def _build_mapper(settings: NgmSettings, device: Any) -> Any:

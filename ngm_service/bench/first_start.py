@@ -162,7 +162,7 @@ def stop_cycles(
 
     Returns:
         Per cycle: ``signal``, ``exit_code``, ``after_bye`` ("" when clean), ``warming`` (at
-        the stop), ``clean``.
+        the stop), ``clean``, and for an unclean one its log's ``log_tail``.
     """
     import random
     from concurrent.futures import ThreadPoolExecutor
@@ -200,6 +200,7 @@ def _one_stop(i: int, root: Path, frames: list[Any], idle_s: float) -> dict[str,
         "after_bye": svc.after_bye,
         "warming": warming,
         "clean": clean,
+        **({} if clean else {"log_tail": svc.tail(25)}),
     }
 
 

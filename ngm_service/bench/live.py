@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import threading
 import time
 from pathlib import Path
 from typing import Any
@@ -196,14 +197,24 @@ def stream_through_service(sc: LiveScenario, ngm: Any, args: argparse.Namespace,
 
 
 def region_after_one_keyframe(sc: LiveScenario, ngm: Any, since_version: int) -> dict[str, Any]:
-    """A viewer's refresh: one keyframe more (the stream's middle keyframe seen again, under a
-    new id, at its final pose) while training goes on, then the mesh of what changed since
-    ``since_version`` (the settled mesh's); its round trip, size and breakdown."""
-    kf = sc.keyframes[len(sc.keyframes) // 2]
-    T_W_C = (sc.final_poses or {}).get(kf.keyframe_id, kf.frame.T_W_C)
-    new_id = max(k.keyframe_id for k in sc.keyframes) + 1
-    f = kf.frame
-    ngm.add_keyframe(new_id, f.rgb, f.depth_m, f.intrinsics, T_W_C)
+    """A viewer's refresh: one keyframe more (a frame between the stream's two middle
+    keyframes, at its ground-truth pose: new rays, so the priors it meets change) while training
+    goes on, then, on its map event, the mesh of what changed since ``since_version`` (the
+    settled mesh's); its round trip, size and breakdown."""
+    ids = sorted(k.keyframe_id for k in sc.keyframes)
+    mid = ids[len(ids) // 2]
+    before = ids[max(len(ids) // 2 - 1, 0)]
+    f = sc.dataset[(before + mid) // 2]  # a keyframe again only when they are adjacent
+    new_id = ids[-1] + 1
+    T_W_C = f.T_W_C
+    fused = threading.Event()  # a viewer refreshes on the map event, not on the ack (stored)
+    sub = ngm.subscribe_events(lambda ev: ev.kind == "keyframe" and fused.set())
+    try:
+        ngm.add_keyframe(new_id, f.rgb, f.depth_m, f.intrinsics, T_W_C)
+        if not fused.wait(MESH_TIMEOUT_S):
+            raise RuntimeError(f"keyframe {new_id} was stored but no map event came")
+    finally:
+        sub.undeclare()
     t0 = time.perf_counter()
     mesh = ngm.mesh(
         MESH_VOXEL_M, format="arrays", since_version=since_version, timeout_s=MESH_TIMEOUT_S

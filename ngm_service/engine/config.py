@@ -119,6 +119,11 @@ class EngineConfig(BaseModel):
     other writers get CONFLICT (``engine.writer_lease``)."""
     checkpoint_on_shutdown: bool = True
     """Write a checkpoint on a clean shutdown when a data dir is set."""
+    stop_timeout_s: float = Field(20.0, gt=0)
+    """Longest wait at shutdown for the queued work and the final checkpoint. Beyond it the
+    service logs where the worker is and exits without them: the write-ahead log holds every
+    acknowledged keyframe and graph update, the next start replays them. Below the 30 s a
+    supervisor (Docker's ``stop_grace_period`` in our compose file) waits before SIGKILL."""
     warm_up_max_s: float = Field(300.0, ge=0)
     """Status reports the service ready only once the kernels compiled at start are done
     (training and queries at full speed), but at the latest this long after the start."""

@@ -12,12 +12,14 @@ from __future__ import annotations
 import logging
 import queue
 import threading
+import time
 from concurrent.futures import Future
 from concurrent.futures import TimeoutError as FutureTimeout
 from pathlib import Path
 from typing import Any
 
 from ngm_service.core.errors import DeadlineExceeded, NotReady, Overloaded
+from ngm_service.core.thread_dump import log_busy_thread
 from ngm_service.core.types import MeshResult
 from ngm_service.engine.admission import RESERVED_INGEST_SLOTS, Admission, enqueue
 from ngm_service.engine.commands import (
@@ -177,28 +179,35 @@ class MappingEngine:
         if self._periodic is not None:
             self._periodic.start()
 
-    def stop(self, timeout_s: float = 30.0) -> None:
+    def stop(self, timeout_s: float | None = None) -> None:
         """Stop accepting, finish queued work, write a checkpoint (if configured), stop.
 
         Args:
-            timeout_s: Longest wait for the queued work; what is left fails with NotReady.
+            timeout_s: Longest wait for all of it (default ``cfg.stop_timeout_s``); what is
+                left queued fails with NotReady, and a worker still busy then is left to the
+                process's exit (the write-ahead log has the data; the log says where it was).
         """
         self._accepting = False
         if self._thread is None:
             return
+        deadline = time.monotonic() + (self.cfg.stop_timeout_s if timeout_s is None else timeout_s)
         if self._periodic is not None:
             self._periodic.stop()
         self._drain.set()
         self._lanes.wake.set()
-        self._thread.join(timeout_s)
+        self._thread.join(_left(deadline))
         if self._queries is not None:
-            self._queries.join(5.0)
+            self._queries.join(min(5.0, _left(deadline)))
         self._stop.set()
         self._lanes.wake.set()
-        self._thread.join(5.0)
+        self._thread.join(min(5.0, _left(deadline)))
         failed = fail_pending(self._lanes, NotReady("the service is shutting down"))
         if failed:
             logger.warning("shutdown: %d queued commands were not run", failed)
+        if self._thread.is_alive():
+            log_busy_thread(self._thread, "shutdown: the engine worker is still busy")
+            self._thread = None
+            return  # the journal stays open: the worker may still be writing a checkpoint
         self._thread = None
         if self._journal is not None:
             self._journal.close()
@@ -352,3 +361,7 @@ class MappingEngine:
         from ngm_service.engine.restore import recover_worker
 
         return recover_worker(self._journal, self._worker, self._admission)
+
+
+def _left(deadline: float) -> float:
+    return max(0.0, deadline - time.monotonic())
