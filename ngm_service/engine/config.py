@@ -59,6 +59,11 @@ class EngineConfig(BaseModel):
     """Target duration of one batch of that repair (fields fused again together, sized from
     the batches before; the map lock is held for a batch, so an SDF query waits at most about
     this long for one)."""
+    repair_unit_waited_s: float = Field(0.2, gt=0)
+    """The same while a mesh or render waits for the repair (``slow_waits_for_repair``):
+    bigger batches read each stored view once for more fields (a 4-room loop closure, 199
+    fields: ~3.0 s in batches of 5 fields, ~2.2 s in batches of 16 or more, 2-core CPU); an
+    SDF query then waits up to about this long for a batch."""
     max_render_cost: int = Field(67_108_864, ge=1)
     """Largest render accepted, in pixel-samples: width x height x the samples of one ray
     (coarse surface search to the far plane, depth samples, normals: ``render_samples_per_ray``

@@ -219,7 +219,7 @@ class Worker(LaneService, CommandExecution):
         if maintain is None or not getattr(self.mapper, "prior_stale", 0):
             return False
         own_guard = getattr(self.mapper, "write_guard", None) is not None
-        n = max(1, min(64, int(self._cfg.repair_unit_s / max(self._repair_field_s, 1e-4))))
+        n = max(1, min(64, int(self._repair_unit_s() / max(self._repair_field_s, 1e-4))))
         try:
             with nullcontext() if own_guard else self.map_lock.write():
                 t0 = time.perf_counter()
@@ -230,6 +230,12 @@ class Worker(LaneService, CommandExecution):
         except Exception:  # the stale field stays as it is; the map keeps serving
             logger.exception("prior re-fusion failed")
         return True
+
+    def _repair_unit_s(self) -> float:
+        """Target duration of the next repair batch: longer while a client's mesh or render
+        waits for the repair to finish (``slow_waits_for_repair``)."""
+        waited = self._cfg.slow_waits_for_repair and self._slow is None and self._lanes.slow.qsize()
+        return self._cfg.repair_unit_waited_s if waited else self._cfg.repair_unit_s
 
     def _training_overdue(self, train: bool) -> bool:
         """Continuous mode: training has waited ``max_train_gap_s`` behind a busy ingest lane

@@ -225,3 +225,37 @@ def test_fairness_a_big_query_is_dropped_once_its_deadline_passed() -> None:
         assert len(mapper.sizes) == calls and engine.chunked_queries == 0
     finally:
         engine.stop(5.0)
+
+
+class _StaleMapper(SchedulingFakeMapper):
+    """A graph update left ``stale`` priors; each field's repair takes ``field_s``."""
+
+    def __init__(self, stale: int, field_s: float = 0.005) -> None:
+        super().__init__()
+        self.stale, self.field_s, self.batches = stale, field_s, []
+
+    @property
+    def prior_stale(self) -> int:
+        return self.stale
+
+    def maintain_prior(self, max_fields: int = 1) -> int:
+        n = min(max_fields, self.stale)
+        time.sleep(n * self.field_s)
+        self.stale -= n
+        self.batches.append(n)
+        return n
+
+
+def test_the_repair_takes_bigger_batches_while_a_mesh_waits_for_it() -> None:
+    cfg = EngineConfig(repair_unit_s=0.02, repair_unit_waited_s=0.1)
+    mapper = _StaleMapper(stale=400)
+    worker, lanes = _worker(mapper, cfg)
+    for _ in range(6):  # nobody waits: batches of about 0.02 s (the estimate settles first)
+        worker.turn()
+    alone = mapper.batches[-1]
+    lanes.slow.put(ExtractMesh(0.1))
+    for _ in range(4):
+        worker.turn()
+    waited = mapper.batches[-1]
+    assert 2 <= alone <= 8 and 12 <= waited <= 40, mapper.batches
+    assert mapper.stale > 0 and lanes.slow.qsize() == 1  # the mesh starts once repaired
