@@ -25,6 +25,11 @@ from ngm_service.map.prior import FUSION_BLOCK, TSDF_SCALE, FieldPrior
 
 logger = logging.getLogger(__name__)
 
+FUSE_CHUNK = 8
+"""(field, block) items a fusion thread takes at a time: most blocks are culled at once and
+the visible ones cluster, so equal static halves leave a thread idle (the 199-field repair of
+a 4-room loop closure: 2.04 -> 1.91 s median, and 1.87-2.54 -> 1.85-1.94 s spread)."""
+
 
 def fields_in_view(
     centers_W: np.ndarray,
@@ -132,6 +137,8 @@ def _fuse_numba(
     if cpu_kernels.loading():
         return None
     try:
+        import numba
+
         from ngm_service.map import numba_prior
     except ImportError:
         return None
@@ -141,28 +148,29 @@ def _fuse_numba(
     changed = np.zeros(m * nb**3, np.uint8)
     one = np.zeros(1, np.uint8)
     f32 = np.float32
-    numba_prior.fuse(
-        prior.tsdf.numpy().reshape(-1),
-        prior.weight.numpy().reshape(-1),
-        prior.rgb.numpy().reshape(-1) if prior.color else one,
-        prior.color_weight.numpy().reshape(-1) if prior.color else one,
-        slots.numpy().astype(np.int64),
-        np.ascontiguousarray(T_C_F[:, :3, :4], f32),
-        np.array([intr.fx, intr.fy, intr.cx, intr.cy], f32),
-        depth,
-        image,
-        *_depth_tiles(depth, depth_range_m, numba_prior),
-        n,
-        f32(prior.spacing_m),
-        f32(prior.radius_m),
-        f32(tau),
-        f32(depth_range_m[0]),
-        f32(depth_range_m[1]),
-        int(prior.cfg.max_weight),
-        prior.color,
-        counts,
-        changed,
-    )
+    with numba.parallel_chunksize(FUSE_CHUNK):
+        numba_prior.fuse(
+            prior.tsdf.numpy().reshape(-1),
+            prior.weight.numpy().reshape(-1),
+            prior.rgb.numpy().reshape(-1) if prior.color else one,
+            prior.color_weight.numpy().reshape(-1) if prior.color else one,
+            slots.numpy().astype(np.int64),
+            np.ascontiguousarray(T_C_F[:, :3, :4], f32),
+            np.array([intr.fx, intr.fy, intr.cx, intr.cy], f32),
+            depth,
+            image,
+            *_depth_tiles(depth, depth_range_m, numba_prior),
+            n,
+            f32(prior.spacing_m),
+            f32(prior.radius_m),
+            f32(tau),
+            f32(depth_range_m[0]),
+            f32(depth_range_m[1]),
+            int(prior.cfg.max_weight),
+            prior.color,
+            counts,
+            changed,
+        )
     return counts.reshape(m, -1).sum(axis=1), changed.reshape(m, -1).astype(bool)
 
 
