@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import torch
 
-from ngm_service.map import cpu_kernels
+from ngm_service.map import cpu_kernel_build, cpu_kernels
 from ngm_service.map.neighbours import FieldIndex
 from ngm_service.queries.blend import blend
 from ngm_service.queries.config import QueryConfig
@@ -184,12 +184,12 @@ def test_finite_difference_gradient_through_the_kernel() -> None:
 def test_compile_failure_leaves_the_torch_path(
     monkeypatch: pytest.MonkeyPatch, caplog: pytest.LogCaptureFixture
 ) -> None:
-    monkeypatch.setattr(cpu_kernels, "_STATE", cpu_kernels._State())
+    monkeypatch.setattr(cpu_kernel_build, "_STATE", cpu_kernel_build._State())
 
     def broken(_nk) -> None:
         raise RuntimeError("no LLVM today")
 
-    monkeypatch.setattr(cpu_kernels, "_run_tiny", broken)
+    monkeypatch.setattr(cpu_kernel_build, "_run_tiny", broken)
     assert cpu_kernels.prepare() is None and cpu_kernels.ready() is None
     assert "no LLVM today" in caplog.text
     bank = make_bank("permutohedral", levels=12)
