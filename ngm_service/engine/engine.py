@@ -204,12 +204,11 @@ class MappingEngine:
         failed = fail_pending(self._lanes, NotReady("the service is shutting down"))
         if failed:
             logger.warning("shutdown: %d queued commands were not run", failed)
-        if self._thread.is_alive():
+        busy = self._thread.is_alive()
+        if busy:  # the journal stays open: the worker may still be writing a checkpoint
             log_busy_thread(self._thread, "shutdown: the engine worker is still busy")
-            self._thread = None
-            return  # the journal stays open: the worker may still be writing a checkpoint
         self._thread = None
-        if self._journal is not None:
+        if self._journal is not None and not busy:
             self._journal.close()
 
     def _halt(self) -> None:

@@ -206,21 +206,15 @@ _TILE = 8
 
 
 def _depth_tiles(
-    depth: np.ndarray, depth_range_m: tuple[float, float], kernels: Any = None
+    depth: np.ndarray, depth_range_m: tuple[float, float], kernels: Any
 ) -> tuple[np.ndarray, int]:
     """float32 ``[ceil(H / 8), ceil(W / 8)]`` deepest valid depth of each 8 x 8 tile (0: none),
-    and the tile size (by the numba kernel of ``kernels``, ``map.numba_prior``, when given)."""
+    and the tile size, by the numba kernel of ``kernels`` (``map.numba_prior``)."""
     H, W = depth.shape
-    if kernels is not None:
-        out = np.empty((-(-H // _TILE), -(-W // _TILE)), np.float32)
-        lo, hi = (np.float32(v) for v in depth_range_m)
-        kernels.depth_tiles(np.ascontiguousarray(depth, np.float32), lo, hi, _TILE, out)
-        return out, _TILE
-    valid = (depth > depth_range_m[0]) & (depth <= depth_range_m[1])
-    d = np.zeros((-(-H // _TILE) * _TILE, -(-W // _TILE) * _TILE), np.float32)
-    d[:H, :W] = np.where(valid, depth, 0.0)
-    tiles = d.reshape(d.shape[0] // _TILE, _TILE, d.shape[1] // _TILE, _TILE).max(axis=(1, 3))
-    return np.ascontiguousarray(tiles, np.float32), _TILE
+    out = np.empty((-(-H // _TILE), -(-W // _TILE)), np.float32)
+    lo, hi = (np.float32(v) for v in depth_range_m)
+    kernels.depth_tiles(np.ascontiguousarray(depth, np.float32), lo, hi, _TILE, out)
+    return out, _TILE
 
 
 def grid_points_F(prior: FieldPrior) -> Tensor:

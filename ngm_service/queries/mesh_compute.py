@@ -65,9 +65,8 @@ def compute_blocks(
     with ``prior_first``, then refined onto prior + network in ``finish_blocks``; ``cells``:
     the blocks' cell masks near the prior's surface and voxels per cell edge)."""
     n = grid.cells + 1
-    out: dict[tuple[int, int, int], Block] = {}
     if len(blocks) == 0:
-        return out
+        return {}
     volumes = None
     t0 = time.perf_counter()
     if prior_first:
@@ -75,14 +74,8 @@ def compute_blocks(
         volumes = prior_block_volumes(bank, index, cfg, grid, blocks, masks, sub)
     if volumes is not None:  # the prior on the whole lattice is cheaper than a coarse pass
         stats.fine_points += volumes.size
-        t1 = time.perf_counter()
-        for b, volume in zip(blocks, volumes, strict=True):
-            out[tuple(int(v) for v in b)] = march(volume, b, grid)
-        t2 = time.perf_counter()
-        finish_blocks(bank, index, cfg, grid, out, seen_fn, prior_first)
-        stats.evaluate_s += (t1 - t0) + (time.perf_counter() - t2)
-        stats.march_s += t2 - t1
-        return out
+        return _march_and_finish(bank, index, cfg, grid, blocks, volumes, stats, seen_fn,
+                                 prior_first, t0)  # fmt: skip
     nc3 = grid.coarse_per_block + 3
     if grid.factor > 1:
         cidx = np.concatenate([mb.coarse_indices(grid, b) for b in blocks])
@@ -108,12 +101,33 @@ def compute_blocks(
         stats.fine_points += len(fsdf)
         fvals = fsdf[finv]
     start = 0
-    t1 = time.perf_counter()
-    for b, (volume, local) in zip(blocks, plans, strict=True):
-        vals = fvals[start : start + len(local)]
+    for volume, local in plans:
+        volume[local[:, 0], local[:, 1], local[:, 2]] = fvals[start : start + len(local)]
         start += len(local)
-        volume[local[:, 0], local[:, 1], local[:, 2]] = vals
-        out[tuple(int(v) for v in b)] = march(volume, b, grid)
+    volumes = [volume for volume, _ in plans]
+    return _march_and_finish(bank, index, cfg, grid, blocks, volumes, stats, seen_fn,
+                             prior_first, t0)  # fmt: skip
+
+
+def _march_and_finish(
+    bank: Any,
+    index: FieldIndex,
+    cfg: QueryConfig,
+    grid: mb.Grid,
+    blocks: np.ndarray,
+    volumes: Any,
+    stats: MeshStats,
+    seen_fn: SeenFn | None,
+    prior_first: bool,
+    t0: float,
+) -> dict[tuple[int, int, int], Block]:
+    """Marching cubes of each block's SDF volume, then refinement and colour
+    (``finish_blocks``); the time since ``t0`` and after the march counts as evaluation."""
+    t1 = time.perf_counter()
+    out = {
+        tuple(int(v) for v in b): march(vol, b, grid)
+        for b, vol in zip(blocks, volumes, strict=True)
+    }
     t2 = time.perf_counter()
     finish_blocks(bank, index, cfg, grid, out, seen_fn, prior_first)
     stats.evaluate_s += (t1 - t0) + (time.perf_counter() - t2)
