@@ -6,7 +6,9 @@ same data dir and checks that every keyframe id and graph ``seq`` acknowledged s
 present (a resend of each acknowledged id is a duplicate; ``status`` counts match), then ingests
 more. Even cycles SIGKILL it at a seeded random moment *during* ingest; odd cycles SIGKILL it
 while idle right after an ``admin/save`` and recording the SDF at fixed probe points, and the
-next start must answer exactly the same SDF (trained weights restored from the checkpoint).
+next start must answer exactly the same SDF once at full speed, as it was recorded (trained
+weights restored from the checkpoint; a warming service answers on the torch path, equal to
+float rounding only).
 The counts are asserted: training ran, graph updates and mid-ingest kills happened, every exact
 SDF check ran; a front-end error other than the dying process (BUSY, invalid request) fails.
 ``NGM_CRASH_CYCLES`` (default 3) cycles, ``NGM_CRASH_SEED`` the seed.
@@ -122,6 +124,13 @@ def _settled_iterations(ngm: NgmClient, quiet_s: float = 0.6, limit_s: float = 6
     raise AssertionError("lockstep training did not settle")
 
 
+def _at_full_speed(ngm: NgmClient) -> None:
+    """Wait until no kernel compiles in the background: a warming service answers on the torch
+    path, which agrees with the numba kernels and the compiled encoding to float rounding only,
+    and the SDF before a kill and after the restart must come from the same code."""
+    assert not ngm.wait_until_warm(START_TIMEOUT_S).warming, "still warming"
+
+
 @pytest.mark.timeout(120 + 60 * CYCLES)
 def test_sigkill_cycles_lose_nothing(tmp_path: Path, frames: list) -> None:
     rng = random.Random(SEED)
@@ -144,6 +153,7 @@ def test_sigkill_cycles_lose_nothing(tmp_path: Path, frames: list) -> None:
             ngm = server.client()
             lost += _verify(ngm, frames, acked)
             if expected_sdf is not None:
+                _at_full_speed(ngm)
                 got = ngm.sdf(probes).sdf_m
                 np.testing.assert_array_equal(got, expected_sdf, err_msg=f"cycle {cycle}")
                 sdf_checks += 1
@@ -160,6 +170,7 @@ def test_sigkill_cycles_lose_nothing(tmp_path: Path, frames: list) -> None:
                 assert trained > 0, "lockstep training did not run"
                 iterations = max(iterations, trained)
                 ngm.save()
+                _at_full_speed(ngm)
                 expected_sdf = np.array(ngm.sdf(probes).sdf_m)
             else:  # kill at a random moment during ingest
                 n = 40
