@@ -93,6 +93,4 @@ def _observe_floor(bank: Any, ids: Any, height_m: float) -> None:
     for i in ids.tolist():
         z_W = float(bank.T_W_F[i, 2, 3]) + z_F
         s = ((z_W - height_m) / float(bank.truncation_m)).clamp(-1, 1)
-        prior.tsdf[i] = (s * TSDF_SCALE).round().to(torch.int16)
-        prior.weight[i] = 1
-    prior.mark_unobserved()
+        prior.store_dense(torch.tensor([i]), (s * TSDF_SCALE).round().to(torch.int16)[None], 1)

@@ -133,36 +133,44 @@ def _run_tiny_prior(npk: ModuleType, nsf: ModuleType) -> None:
     """Compile the prior's kernels (``map.numba_prior``, ``map.numba_surface``) for the types
     their callers pass."""
     f32, u8, n = np.float32, np.uint8, 2
-    tsdf, w = np.zeros(n**3, np.int16), np.zeros(n**3, u8)
-    rgb, cw = np.zeros(3 * n**3, u8), np.zeros(n**3, u8)
+    pg = _tiny_grids()
     T_C_F = np.zeros((1, 3, 4), f32)
+    z64, z8 = np.zeros(1, np.int64), np.zeros(1, u8)
     npk.fuse(
-        tsdf, w, rgb, cw, np.zeros(1, np.int64), T_C_F, np.ones(4, f32), np.zeros((1, 1), f32),
+        pg, z64, z64, np.zeros(0, u8), T_C_F, np.ones(4, f32), np.zeros((1, 1), f32),
         np.zeros((1, 1, 3), u8), np.zeros((1, 1), f32), 8, n, f32(1.0), f32(0.5), f32(0.1),
-        f32(0.1), f32(1.0), 8, True, np.zeros(1, np.int64), np.zeros(1, u8),
+        f32(0.1), f32(1.0), 8, True, z64.copy(), z8.copy(), z8.copy(), np.zeros(1, np.uint64),
     )  # fmt: skip
     T_W_F = np.eye(4, dtype=f32)[None]
     npk.prior_volumes(
         np.zeros((1, 3), np.int64), 1, 0.5, np.zeros((1, 2), np.int64), np.zeros((1, 3)), T_W_F,
-        f32(1.0), 1.5, f32(0.5), f32(10.0), f32(1e-3), f32(0.1), tsdf, w, n,
+        f32(1.0), 1.5, f32(0.5), f32(10.0), f32(1e-3), f32(0.1), pg, n,
         np.ones((1, 1, 1, 1), u8), 1, np.zeros((1, 2, 2, 2), f32),
     )  # fmt: skip
     nsf.mark_surface_cells(
-        tsdf, w, np.zeros(1, np.int64), np.eye(4)[None], n, 1.0, 0.5, 100, 0.1, 0.5,
-        np.zeros(3, np.int64), np.ones(3, np.int64), np.zeros(1, u8),
+        pg, z64, np.eye(4)[None], n, 1.0, 0.5, 100, 0.1, 0.5, np.zeros(3, np.int64),
+        np.ones(3, np.int64), np.zeros(1, u8),
     )  # fmt: skip
     npk.prior_gradient(
         np.zeros((1, 3), f32), np.zeros((1, 2), np.int64), np.zeros((1, 2), f32), T_W_F,
-        f32(0.5), f32(10.0), f32(1e-3), f32(1e-3), tsdf, w, n, np.zeros((1, 3), f32),
+        f32(0.5), f32(10.0), f32(1e-3), f32(1e-3), pg, n, np.zeros((1, 3), f32),
     )  # fmt: skip
     npk.prior_sample(
-        np.zeros(1, np.int64), np.zeros((1, 3), f32), n, tsdf, w, rgb, cw, True,
-        np.zeros(1, f32), np.zeros((1, 3), f32), np.zeros(1, f32),
+        z64, np.zeros((1, 3), f32), n, pg, True, np.zeros(1, f32), np.zeros((1, 3), f32),
+        np.zeros(1, f32),
     )  # fmt: skip
     npk.depth_tiles(np.zeros((1, 1), f32), f32(0.1), f32(10.0), 8, np.zeros((1, 1), f32))
 
 
+def _tiny_grids() -> tuple[Any, ...]:
+    """Prior grids of one slot of one brick, never observed (``BrickPools.kernel_arrays``)."""
+    u8 = np.uint8
+    return (
+        np.full(1, -1, np.int32), np.zeros(64, np.int16), np.zeros(64, u8),
+        np.zeros(192, u8), np.zeros(64, u8), np.zeros(64, u8), 1,
+    )  # fmt: skip
+
+
 def _no_prior() -> tuple[Any, ...]:
     """Prior arguments of the query kernel for a bank without prior."""
-    one = np.zeros(1, np.uint8)
-    return np.zeros(1, np.int16), one, one, one, 2, False, False, True
+    return _tiny_grids(), 2, False, False, True

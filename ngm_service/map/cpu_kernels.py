@@ -87,14 +87,8 @@ def prior_sample(
         f = np.where(valid.numpy().reshape(-1), f, -1)
     s, col, cov = np.empty(P, np.float32), np.empty((P, 3), np.float32), np.empty(P, np.float32)
     color = bool(prior.color and with_color)
-    one = np.zeros(1, np.uint8)
-    grids = (
-        prior.tsdf.numpy().reshape(-1), prior.weight.numpy().reshape(-1),
-        prior.rgb.numpy().reshape(-1) if color else one,
-        prior.color_weight.numpy().reshape(-1) if color else one,
-    )  # fmt: skip
-    if not run_kernel("prior sample", npk.prior_sample, f, pts, prior.n, *grids, color,
-                      s, col, cov):  # fmt: skip
+    pg = prior.kernel_arrays(color)
+    if not run_kernel("prior sample", npk.prior_sample, f, pts, prior.n, pg, color, s, col, cov):
         return None
     return torch.from_numpy(s), torch.from_numpy(col), torch.from_numpy(cov)
 
@@ -193,13 +187,8 @@ def _prior_arrays(bank: Any, with_net: bool = True, with_color: bool = True) -> 
     prior = getattr(bank, "prior", None)
     if prior is None:
         return _no_prior()
-    flat = [t.numpy().reshape(-1) for t in (prior.tsdf, prior.weight)]
     color = bool(prior.color and with_color)
-    if color:
-        flat += [prior.rgb.numpy().reshape(-1), prior.color_weight.numpy().reshape(-1)]
-    else:
-        flat += [np.zeros(1, np.uint8), np.zeros(1, np.uint8)]
-    return (*flat, int(prior.n), True, color, with_net)
+    return prior.kernel_arrays(color), int(prior.n), True, color, with_net
 
 
 def _residual(bank: Any) -> np.ndarray:
@@ -219,9 +208,7 @@ def _slots(bank: Any) -> int:
     ]  # fmt: skip
     prior = getattr(bank, "prior", None)
     if prior is not None:
-        tensors += [prior.tsdf, prior.weight] + (
-            [prior.rgb, prior.color_weight] if prior.color else []
-        )
+        tensors.append(prior.bricks.table)
     return min(int(t.shape[0]) for t in tensors)
 
 

@@ -175,7 +175,7 @@ def _unit_cube(p_W, n, T_W_F, f, inv_2r, u, k):
 @njit(parallel=True, nogil=True, boundscheck=False, cache=True)
 def permuto_blend(p_W, ids, dist, T_W_F, shift, sf, table, w1, b1, w2, b2, residual,
                   radius, inv_2r, xi, skip, table_size, primes,
-                  ptsdf, pweight, prgb, pcweight, pn, use_prior, use_color, with_net,
+                  pg, pn, use_prior, use_color, with_net,
                   out, observed):  # fmt: skip
     """Blended raw outputs ``(r, g, b, s)`` at N points; 1 where no field covers the point.
 
@@ -190,9 +190,9 @@ def permuto_blend(p_W, ids, dist, T_W_F, shift, sf, table, w1, b1, w2, b2, resid
         radius, inv_2r, xi, skip: float32 field radius r, 1 / (2 r) (rounded once, as the
             torch path does), distance factor, skip weight.
         table_size: T; primes: int64 ``[3]`` hash factors already reduced mod T.
-        ptsdf, pweight, prgb, pcweight, pn: the prior grids (``map.prior``, flat) and their
-            points per axis; use_prior: add the prior and weigh by its coverage;
-            use_color: the prior has colour; with_net: False evaluates the prior alone.
+        pg, pn: the prior grids (``map.numba_bricks``) and their points per axis;
+            use_prior: add the prior and weigh by its coverage; use_color: the prior has
+            colour; with_net: False evaluates the prior alone.
         out: float32 ``[N, 4]`` written; observed: bool ``[N]`` written.
     """
     N, K = ids.shape
@@ -220,8 +220,8 @@ def permuto_blend(p_W, ids, dist, T_W_F, shift, sf, table, w1, b1, w2, b2, resid
                 if w[k] > 0:
                     _unit_cube(p_W, n, T_W_F, ids[n, k], inv_2r, u, k)
                     if use_prior:
-                        w[k] *= prior_at(u[k, 0], u[k, 1], u[k, 2], ids[n, k], pn, ptsdf,
-                                         pweight, prgb, pcweight, use_color, pv[k])  # fmt: skip
+                        w[k] *= prior_at(u[k, 0], u[k, 1], u[k, 2], ids[n, k], pn, pg,
+                                         use_color, pv[k])  # fmt: skip
             if not _normalise(w, skip) > 0:
                 observed[n] = False
                 out[n, :] = _F32(1.0)

@@ -10,7 +10,8 @@ when numba is installed. The arithmetic follows the torch reference (``map.prior
 ``map.prior.FieldPrior.sample``) in float32, so both agree up to float rounding.
 
 Why hand-written: fusing one 640x360 keyframe visits ~260k grid points in each of the 10-30
-fields it sees; as torch ops on a 2-core CPU that is ~30 ms per field, here ~1 ms.
+fields it sees; as torch ops on a 2-core CPU that is ~30 ms per field, here ~1 ms; and the
+kernel writes the sparse bricks (``map.prior_bricks``) directly.
 """
 
 from __future__ import annotations
@@ -18,8 +19,10 @@ from __future__ import annotations
 import numpy as np
 from numba import njit, prange
 
+from ngm_service.map.numba_bricks import local
 from ngm_service.map.numba_prior_blend import prior_at, prior_gradient, prior_sample, prior_volumes
-from ngm_service.map.prior import FUSION_BLOCK, TSDF_SCALE
+from ngm_service.map.prior import TSDF_SCALE
+from ngm_service.map.prior_bricks import BRICK, BRICK_CELLS
 
 __all__ = ["depth_tiles", "fuse", "prior_at", "prior_gradient", "prior_sample", "prior_volumes"]
 
@@ -53,8 +56,9 @@ def _update_voxel(tsdf, weight, rgb, cweight, lin, s, near, image, vi, ui, wmax,
     return changed
 
 
-_BLOCK = FUSION_BLOCK
-"""Grid points per edge of the blocks that fusion culls as a whole."""
+_BRICK = BRICK
+"""Grid points per edge of the bricks that fusion culls (and stores) as a whole."""
+_CELLS = BRICK_CELLS
 
 
 @njit(inline="always")
@@ -96,74 +100,132 @@ def _block_visible(R, x0, y0, z0, m0, m1, m2, radius, spacing, fx, fy, cx, cy, W
 
 
 @njit(parallel=True, nogil=True, boundscheck=False, cache=True)
-def fuse(tsdf, weight, rgb, cweight, slots, T_C_F, intr, depth, image, tiles_max, tile,
-         n, spacing, radius, tau, dmin, dmax, wmax, use_color, counts, changed):  # fmt: skip
-    """Fuse one depth image into the grids of fields ``slots`` (projective TSDF).
+def fuse(pg, slots, items, only, T_C_F, intr, depth, image, tiles_max, tile, n, spacing,
+         radius, tau, dmin, dmax, wmax, use_color, counts, changed, need, seen_out):  # fmt: skip
+    """Fuse one depth image into the blocks ``items`` of fields ``slots`` (projective TSDF).
 
-    Blocks of ``_BLOCK``^3 grid points that cannot change are skipped as a whole (most of a
-    field behind a wall, or outside the view: 2.4x faster on a four-room apartment).
+    A block (``2^3`` bricks of ``map.prior_bricks``) or a brick that cannot change is skipped
+    as a whole (most of a field behind a wall, or outside the view). A brick that must first
+    get a row (it was never observed, or it was free and now sees a surface) is not written:
+    ``need`` says which row it needs. A brick never observed that sees free space only gets a
+    free row with a count of 1 at the points ``seen_out`` holds; one that sees a surface is
+    fused again once it has its row (``only``; the caller does both).
 
     Args:
-        tsdf, weight: int16 / uint8 flat ``[C * n^3]`` grids (updated in place).
-        rgb, cweight: uint8 flat ``[C * n^3 * 3]`` / ``[C * n^3]`` (or size 1 without colour).
-        slots: int64 ``[m]`` distinct slots; T_C_F: float32 ``[m, 3, 4]`` camera from field.
+        pg: the prior grids (``map.numba_bricks``), updated in place.
+        slots: int64 ``[m]`` distinct slots; items: int64 ``[k]`` blocks to fuse,
+            ``j nbl^3 + block`` for ``slots[j]`` (``nbl = ceil(nb / 2)`` blocks per axis).
+        only: uint8 ``[m nb^3]``: fuse only the bricks marked 1 (size 0: all).
+        T_C_F: float32 ``[m, 3, 4]`` camera from field.
         intr: float32 ``[4]`` fx, fy, cx, cy; depth: float32 ``[H, W]`` (0 = missing);
             image: uint8 ``[H, W, 3]``.
         tiles_max, tile: float32 deepest valid depth of every ``tile`` x ``tile`` pixels.
         n, spacing, radius: grid points per axis, their spacing and the field radius.
         tau, dmin, dmax: truncation and valid depth range, metres; wmax: weight cap.
-        counts: int64 ``[m * blocks]`` written: updated grid points per (field, block).
-        changed: uint8 ``[m * blocks]`` written: 1 where a value a query reads changed
+        counts: int64 ``[m nb^3]`` updated grid points per brick (written where visited).
+        changed: uint8 ``[k]`` written: 1 where a value a query reads changed in the block
             (the mesh recomputes what is near those blocks only).
+        need: uint8 ``[m nb^3]``: 1 a free row, 2 a surface row (nothing was written).
+        seen_out: uint64 ``[m nb^3]`` where ``need`` is 1: bit ``l`` for point ``l`` seen.
     """
-    H, W = depth.shape
     fx, fy, cx, cy = intr[0], intr[1], intr[2], intr[3]
-    inv_tau = _F32(1.0) / tau
-    nb = (n + _BLOCK - 1) // _BLOCK
-    per_field = nb * nb * nb
-    for item in prange(slots.shape[0] * per_field):
-        j, b = item // per_field, item % per_field
-        x0, y0, z0 = (b // (nb * nb)) * _BLOCK, ((b // nb) % nb) * _BLOCK, (b % nb) * _BLOCK
-        m0, m1, m2 = min(_BLOCK, n - x0), min(_BLOCK, n - y0), min(_BLOCK, n - z0)
-        f = slots[j]
+    H, W = depth.shape
+    nb = pg[6]
+    per, nbl = nb * nb * nb, (nb + 1) // 2
+    for it in prange(items.shape[0]):
+        j, blk = items[it] // (nbl * nbl * nbl), items[it] % (nbl * nbl * nbl)
+        X, Y, Z = (blk // (nbl * nbl)) * 2, ((blk // nbl) % nbl) * 2, (blk % nbl) * 2
         R = T_C_F[j]
-        counts[item] = 0
-        changed[item] = 0
-        if not _block_visible(R, x0, y0, z0, m0, m1, m2, radius, spacing, fx, fy, cx, cy, W,
-                              H, dmin, tau, tile, tiles_max):  # fmt: skip
+        changed[it] = 0
+        m0, m1, m2 = min(8, n - 4 * X), min(8, n - 4 * Y), min(8, n - 4 * Z)
+        if not _block_visible(R, 4 * X, 4 * Y, 4 * Z, m0, m1, m2, radius, spacing, fx, fy, cx,
+                              cy, W, H, dmin, tau, tile, tiles_max):  # fmt: skip
             continue
-        hits = 0
-        for x in range(x0, x0 + m0):
-            px = -radius + _F32(x) * spacing
-            for y in range(y0, y0 + m1):
-                py = -radius + _F32(y) * spacing
-                row = ((f * n + x) * n + y) * n
-                for z in range(z0, z0 + m2):
-                    pz = -radius + _F32(z) * spacing
-                    zc = R[2, 0] * px + R[2, 1] * py + R[2, 2] * pz + R[2, 3]
-                    if not zc > dmin:
-                        continue
-                    xc = R[0, 0] * px + R[0, 1] * py + R[0, 2] * pz + R[0, 3]
-                    yc = R[1, 0] * px + R[1, 1] * py + R[1, 2] * pz + R[1, 3]
-                    uf = fx * xc / zc + cx + _F32(0.5)
-                    vf = fy * yc / zc + cy + _F32(0.5)
-                    if not (uf >= 0 and uf < W and vf >= 0 and vf < H):
-                        continue
-                    ui, vi = np.int64(uf), np.int64(vf)  # truncation = floor for u, v >= 0
-                    d = depth[vi, ui]
-                    if not (d > dmin and d <= dmax):
-                        continue
-                    sdf = d - zc
-                    if sdf < -tau:
-                        continue
-                    s = min(_F32(1.0), sdf * inv_tau)
-                    if _update_voxel(
-                        tsdf, weight, rgb, cweight, row + z, s, abs(sdf) < tau, image, vi, ui,
-                        wmax, use_color,
-                    ):  # fmt: skip
-                        changed[item] = 1
-                    hits += 1
-        counts[item] = hits
+        for sub in range(8):
+            bx, by, bz = X + (sub >> 2), Y + ((sub >> 1) & 1), Z + (sub & 1)
+            if bx >= nb or by >= nb or bz >= nb:
+                continue
+            b = (bx * nb + by) * nb + bz
+            bi = j * per + b
+            if only.shape[0] > 0 and only[bi] == 0:
+                continue
+            x0, y0, z0 = bx * _BRICK, by * _BRICK, bz * _BRICK
+            k0, k1, k2 = min(_BRICK, n - x0), min(_BRICK, n - y0), min(_BRICK, n - z0)
+            if not _block_visible(R, x0, y0, z0, k0, k1, k2, radius, spacing, fx, fy, cx, cy,
+                                  W, H, dmin, tau, tile, tiles_max):  # fmt: skip
+                continue
+            e = np.int64(pg[0][slots[j] * per + b])
+            hits, seen, surf, ch = _fuse_brick(pg, e, R, x0, y0, z0, k0, k1, k2, spacing,
+                                               radius, fx, fy, cx, cy, W, H, depth, image, tau,
+                                               dmin, dmax, wmax, use_color)  # fmt: skip
+            if e < 0 and hits > 0:
+                if surf or e == -1:
+                    need[bi] = 2 if surf else 1
+                    seen_out[bi] = seen
+                    continue
+                ch = _count_free(pg[5], (-2 - e) * _CELLS, seen, wmax)
+            counts[bi] = hits
+            if ch:
+                changed[it] = 1
+
+
+@njit(inline="always")
+def _fuse_brick(pg, e, R, x0, y0, z0, m0, m1, m2, spacing, radius, fx, fy, cx, cy, W, H,
+                depth, image, tau, dmin, dmax, wmax, use_color):  # fmt: skip
+    """The points of one brick (entry ``e``) in view: written where it has a surface row,
+    else only looked at; returns (points updated, bits of those points, whether one is near
+    a surface, whether a value a query reads changed)."""
+    inv_tau = _F32(1.0) / tau
+    hits, seen, surf, ch = 0, np.uint64(0), False, False
+    for x in range(x0, x0 + m0):
+        if surf and e < 0:
+            break  # it needs a surface row: no point in looking further now
+        px = -radius + _F32(x) * spacing
+        for y in range(y0, y0 + m1):
+            py = -radius + _F32(y) * spacing
+            for z in range(z0, z0 + m2):
+                pz = -radius + _F32(z) * spacing
+                zc = R[2, 0] * px + R[2, 1] * py + R[2, 2] * pz + R[2, 3]
+                if not zc > dmin:
+                    continue
+                xc = R[0, 0] * px + R[0, 1] * py + R[0, 2] * pz + R[0, 3]
+                yc = R[1, 0] * px + R[1, 1] * py + R[1, 2] * pz + R[1, 3]
+                uf = fx * xc / zc + cx + _F32(0.5)
+                vf = fy * yc / zc + cy + _F32(0.5)
+                if not (uf >= 0 and uf < W and vf >= 0 and vf < H):
+                    continue
+                ui, vi = np.int64(uf), np.int64(vf)  # truncation = floor for u, v >= 0
+                d = depth[vi, ui]
+                if not (d > dmin and d <= dmax):
+                    continue
+                sdf = d - zc
+                if sdf < -tau:
+                    continue
+                s = min(_F32(1.0), sdf * inv_tau)
+                near = abs(sdf) < tau
+                hits += 1
+                lo = local(x, y, z)
+                if e >= 0:
+                    if _update_voxel(pg[1], pg[2], pg[3], pg[4], e * _CELLS + lo, s, near,
+                                     image, vi, ui, wmax, use_color):  # fmt: skip
+                        ch = True
+                else:
+                    seen |= np.uint64(1) << np.uint64(lo)
+                    surf = surf or s < _F32(1.0) or (use_color and near)
+    return hits, seen, surf, ch
+
+
+@njit(inline="always")
+def _count_free(fw, row, seen, wmax):
+    """One more observation (s = 1) of the points ``seen`` (bits) of a free brick's row;
+    returns whether one was unobserved before."""
+    ch = False
+    for lo in range(_CELLS):
+        if seen & (np.uint64(1) << np.uint64(lo)):
+            w = np.int64(fw[row + lo])
+            ch = ch or w == 0
+            fw[row + lo] = np.uint8(min(w + 1, wmax))
+    return ch
 
 
 @njit(parallel=True, nogil=True, boundscheck=False, cache=True)

@@ -14,15 +14,18 @@ from __future__ import annotations
 import numpy as np
 from numba import njit, prange
 
+from ngm_service.map.numba_bricks import entry, local, tsdf_of
 from ngm_service.map.prior import NO_DATA_RGB, NO_DATA_S, TSDF_SCALE, UNOBSERVED
+from ngm_service.map.prior_bricks import BRICK_CELLS
 
 _F32 = np.float32
 _INV_SCALE = _F32(1.0 / TSDF_SCALE)
 
 
 @njit(inline="always")
-def prior_at(u0, u1, u2, f, n, tsdf, weight, rgb, cweight, use_color, out):
-    """Trilinear prior of field ``f`` at unit-cube point ``u`` over its observed corners.
+def prior_at(u0, u1, u2, f, n, pg, use_color, out):
+    """Trilinear prior of field ``f`` at unit-cube point ``u`` over its observed corners
+    (``pg``: the prior grids, ``map.numba_bricks``).
 
     Writes ``out[0:3]`` colour, ``out[3]`` s (as ``FieldPrior.sample``) and returns the
     coverage in [0, 1].
@@ -36,7 +39,6 @@ def prior_at(u0, u1, u2, f, n, tsdf, weight, rgb, cweight, use_color, out):
     i1 = min(np.int64(np.floor(g1)), n - 2)
     i2 = min(np.int64(np.floor(g2)), n - 2)
     f0, f1, f2 = g0 - _F32(i0), g1 - _F32(i1), g2 - _F32(i2)
-    base = ((f * n + i0) * n + i1) * n + i2
     cov, acc = _F32(0.0), _F32(0.0)
     ccov, r, g, b = _F32(0.0), _F32(0.0), _F32(0.0), _F32(0.0)
     for c in range(8):
@@ -45,16 +47,19 @@ def prior_at(u0, u1, u2, f, n, tsdf, weight, rgb, cweight, use_color, out):
         t1 = f1 if d1 else _F32(1.0) - f1
         t2 = f2 if d2 else _F32(1.0) - f2
         wt = t0 * t1 * t2
-        idx = base + (d0 * n + d1) * n + d2
-        t = tsdf[idx]
+        x, y, z = i0 + d0, i1 + d1, i2 + d2
+        e, lo = entry(pg, f, x, y, z), local(x, y, z)
+        t = tsdf_of(pg, e, lo)
         if t != UNOBSERVED:  # (the weight array is not read: one array for the geometry)
             cov += wt
             acc += wt * (_F32(t) * _INV_SCALE)
-        if use_color and cweight[idx] > 0:
+        if use_color and e >= 0 and pg[4][e * BRICK_CELLS + lo] > 0:
+            idx = 3 * (e * BRICK_CELLS + lo)
+            rgb = pg[3]
             ccov += wt
-            r += wt * (_F32(rgb[3 * idx]) * _F32(1.0 / 255.0))
-            g += wt * (_F32(rgb[3 * idx + 1]) * _F32(1.0 / 255.0))
-            b += wt * (_F32(rgb[3 * idx + 2]) * _F32(1.0 / 255.0))
+            r += wt * (_F32(rgb[idx]) * _F32(1.0 / 255.0))
+            g += wt * (_F32(rgb[idx + 1]) * _F32(1.0 / 255.0))
+            b += wt * (_F32(rgb[idx + 2]) * _F32(1.0 / 255.0))
     if cov > 0:
         out[3] = acc / max(cov, _F32(1e-12))
     if ccov > 0:
@@ -68,15 +73,14 @@ _SAMPLE_CHUNK = 256
 
 
 @njit(parallel=True, nogil=True, boundscheck=False, cache=True)
-def prior_sample(field, u, n, tsdf, weight, rgb, cweight, use_color, s, col, cov):
+def prior_sample(field, u, n, pg, use_color, s, col, cov):
     """``FieldPrior.sample`` without autograd: the trilinear prior of ``field[p]`` at unit-cube
     point ``u[p]`` in one pass (the weights once for SDF and colour, no temporaries); a pair
     of field -1 is not read (no data there: coverage 0).
 
     Args:
         field: int64 ``[P]`` slots (-1: skip); u: float32 ``[P, 3]``; n: grid points per axis.
-        tsdf, weight, rgb, cweight: the flat grids (``rgb``/``cweight`` unread without
-            ``use_color``).
+        pg: the prior grids (``map.numba_bricks``; colour unread without ``use_color``).
         s, col, cov: float32 ``[P]``, ``[P, 3]``, ``[P]`` written (as ``sample`` returns).
     """
     P = field.shape[0]
@@ -87,8 +91,7 @@ def prior_sample(field, u, n, tsdf, weight, rgb, cweight, use_color, s, col, cov
                 cov[p], s[p] = _F32(0.0), NO_DATA_S
                 col[p, 0], col[p, 1], col[p, 2] = NO_DATA_RGB, NO_DATA_RGB, NO_DATA_RGB
                 continue
-            cov[p] = prior_at(u[p, 0], u[p, 1], u[p, 2], field[p], n, tsdf, weight, rgb,
-                              cweight, use_color, pv)  # fmt: skip
+            cov[p] = prior_at(u[p, 0], u[p, 1], u[p, 2], field[p], n, pg, use_color, pv)
             col[p, 0], col[p, 1], col[p, 2], s[p] = pv[0], pv[1], pv[2], pv[3]
 
 
@@ -115,7 +118,7 @@ def _in_marked_cell(mask, b, i, j, k, sub, nc):
 
 @njit(parallel=True, nogil=True, boundscheck=False, cache=True)
 def prior_volumes(blocks, cells, voxel, local, centers, T_W_F, radius, search, inv_2r, xi,
-                  skip, tau, ptsdf, pweight, pn, mask, sub, out):  # fmt: skip
+                  skip, tau, pg, pn, mask, sub, out):  # fmt: skip
     """Blended prior SDF (metres, NaN where no field has seen the point) on the lattice of
     mesh blocks, as ``queries.blend.blend(prior_only=True)`` at ``(b cells + i) voxel``;
     only at the corners of the cells that ``mask`` marks (NaN elsewhere: marching cubes
@@ -128,7 +131,7 @@ def prior_volumes(blocks, cells, voxel, local, centers, T_W_F, radius, search, i
         centers: float64 ``[cap, 3]``; T_W_F: float32 ``[cap, 4, 4]``.
         radius, search, inv_2r, xi, skip, tau: field radius, neighbour search radius,
             1 / (2 r), distance factor, skip weight, truncation.
-        ptsdf, pweight, pn: the prior grids (flat) and points per axis.
+        pg, pn: the prior grids (``map.numba_bricks``) and points per axis.
         mask, sub: uint8 ``[B, nc, nc, nc]`` marked cells of ``sub`` voxels per edge
             (``nc = cells / sub``; ``map.numba_surface.mark_surface_cells``).
         out: float32 ``[B, cells + 1, cells + 1, cells + 1]`` written.
@@ -136,7 +139,6 @@ def prior_volumes(blocks, cells, voxel, local, centers, T_W_F, radius, search, i
     K = 2 if local.shape[1] >= 2 else 1
     m = cells + 1
     nc = mask.shape[1]
-    one = np.zeros(1, np.uint8)
     for item in prange(blocks.shape[0] * m):
         b, i = item // m, item % m
         best_d = np.empty(K, np.float64)
@@ -179,8 +181,7 @@ def prior_volumes(blocks, cells, voxel, local, centers, T_W_F, radius, search, i
                     w[q] = _F32(0.0)
                     if best_f[q] >= 0:
                         _unit(x, y, z, T_W_F, best_f[q], inv_2r, u)
-                        cov = prior_at(u[0], u[1], u[2], best_f[q], pn, ptsdf, pweight,
-                                       one, one, False, pv)  # fmt: skip
+                        cov = prior_at(u[0], u[1], u[2], best_f[q], pn, pg, False, pv)
                         dq = np.float32(np.sqrt(best_d[q]))
                         w[q] = np.exp(-xi * (dq - d0)) * cov
                         sv[q] = pv[3]
@@ -213,18 +214,17 @@ def _normalise_weights(w, skip):
 
 
 @njit(parallel=True, nogil=True, boundscheck=False, cache=True)
-def prior_gradient(p_W, ids, dist, T_W_F, inv_2r, xi, skip, eps, ptsdf, pweight, pn, grad):
+def prior_gradient(p_W, ids, dist, T_W_F, inv_2r, xi, skip, eps, pg, pn, grad):
     """Gradient (per metre) of the blended prior s at points, by central differences of each
     field's prior with the blending weights of the point itself (they vary slowly).
 
     Args:
         p_W: float32 ``[N, 3]``; ids, dist: ``[N, K]`` nearest fields (-1 / inf missing).
         T_W_F, inv_2r, xi, skip: field poses, 1 / (2 r), distance factor, skip weight.
-        eps: half step, metres; ptsdf, pweight, pn: the prior grids and points per axis.
+        eps: half step, metres; pg, pn: the prior grids and points per axis.
         grad: float32 ``[N, 3]`` written (0 where no field has seen the point).
     """
     N, K = ids.shape
-    one = np.zeros(1, np.uint8)
     for n in prange(N):
         w = np.empty(K, np.float32)
         u = np.empty(3, np.float32)
@@ -236,7 +236,7 @@ def prior_gradient(p_W, ids, dist, T_W_F, inv_2r, xi, skip, eps, ptsdf, pweight,
             f = ids[n, q]
             if f >= 0:
                 _unit(x, y, z, T_W_F, f, inv_2r, u)
-                cov = prior_at(u[0], u[1], u[2], f, pn, ptsdf, pweight, one, one, False, pv)
+                cov = prior_at(u[0], u[1], u[2], f, pn, pg, False, pv)
                 w[q] = np.exp(-xi * (dist[n, q] - dist[n, 0])) * cov
         if not _normalise_weights(w, skip) > 0:
             continue
@@ -250,6 +250,6 @@ def prior_gradient(p_W, ids, dist, T_W_F, inv_2r, xi, skip, eps, ptsdf, pweight,
                     e = _F32(sign) * eps
                     _unit(x + (e if a == 0 else _F32(0.0)), y + (e if a == 1 else _F32(0.0)),
                           z + (e if a == 2 else _F32(0.0)), T_W_F, f, inv_2r, u)  # fmt: skip
-                    prior_at(u[0], u[1], u[2], f, pn, ptsdf, pweight, one, one, False, pv)
+                    prior_at(u[0], u[1], u[2], f, pn, pg, False, pv)
                     diff += _F32(sign) * pv[3]
                 grad[n, a] += w[q] * diff / (_F32(2.0) * eps)

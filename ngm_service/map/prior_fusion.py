@@ -85,8 +85,8 @@ def fuse_keyframe(
         depth_range_m: Valid depth (min, max).
         keyframe_id: Recorded as a contributor of every slot it reached.
         changed_boxes: Appended: world boxes ``[k, 2, 3]`` (min, max) around the grid points
-            whose values changed (blocks of ``_BLOCK``^3 points; whole fields on the torch
-            path), for the mesh cache.
+            whose values changed (blocks of ``FUSION_BLOCK``^3 points; whole fields on the
+            torch path), for the mesh cache.
 
     Returns:
         Grid points updated.
@@ -142,36 +142,60 @@ def _fuse_numba(
         from ngm_service.map import numba_prior
     except ImportError:
         return None
-    m, n = slots.numel(), prior.n
-    nb = -(-n // numba_prior._BLOCK)
-    counts = np.zeros(m * nb**3, np.int64)
-    changed = np.zeros(m * nb**3, np.uint8)
-    one = np.zeros(1, np.uint8)
-    f32 = np.float32
+    m, n, f32 = slots.numel(), prior.n, np.float32
+    pg = prior.kernel_arrays()
+    nb = prior.bricks.nb
+    per, nbl = nb**3, -(-nb // 2)
+    blocks = np.arange(m * nbl**3, dtype=np.int64)
+    counts, changed = np.zeros(m * per, np.int64), np.zeros(len(blocks), np.uint8)
+    need, seen = np.zeros(m * per, np.uint8), np.zeros(m * per, np.uint64)
+    args = (
+        np.ascontiguousarray(T_C_F[:, :3, :4], f32),
+        np.array([intr.fx, intr.fy, intr.cx, intr.cy], f32),
+        depth, image, *_depth_tiles(depth, depth_range_m, numba_prior), n,
+        f32(prior.spacing_m), f32(prior.radius_m), f32(tau), f32(depth_range_m[0]),
+        f32(depth_range_m[1]), int(prior.cfg.max_weight), prior.color,
+    )  # fmt: skip
+    slots_np = slots.numpy().astype(np.int64)
     with numba.parallel_chunksize(FUSE_CHUNK):
-        numba_prior.fuse(
-            prior.tsdf.numpy().reshape(-1),
-            prior.weight.numpy().reshape(-1),
-            prior.rgb.numpy().reshape(-1) if prior.color else one,
-            prior.color_weight.numpy().reshape(-1) if prior.color else one,
-            slots.numpy().astype(np.int64),
-            np.ascontiguousarray(T_C_F[:, :3, :4], f32),
-            np.array([intr.fx, intr.fy, intr.cx, intr.cy], f32),
-            depth,
-            image,
-            *_depth_tiles(depth, depth_range_m, numba_prior),
-            n,
-            f32(prior.spacing_m),
-            f32(prior.radius_m),
-            f32(tau),
-            f32(depth_range_m[0]),
-            f32(depth_range_m[1]),
-            int(prior.cfg.max_weight),
-            prior.color,
-            counts,
-            changed,
-        )
+        numba_prior.fuse(pg, slots_np, blocks, _ALL, *args, counts, changed, need, seen)
+        todo = np.flatnonzero(need)
+        if len(todo):  # bricks seen for the first time, or free ones now near a surface
+            j, b = np.divmod(todo, per)
+            prior.bricks.provide(
+                torch.from_numpy(slots_np[j]), torch.from_numpy(b),
+                torch.from_numpy(need[todo]), torch.from_numpy(seen[todo].view(np.int64)),
+            )  # fmt: skip
+            first_free = todo[need[todo] == 1]
+            counts[first_free] = _popcount(seen[first_free])
+            changed[np.unique(_block_of(first_free, nb))] = 1
+            todo = todo[need[todo] == 2]
+        if len(todo):  # now with their surface rows
+            again = np.unique(_block_of(todo, nb))
+            only = np.zeros(m * per, np.uint8)
+            only[todo] = 1
+            ch = np.zeros(len(again), np.uint8)
+            numba_prior.fuse(prior.kernel_arrays(), slots_np, again, only, *args, counts, ch,
+                             need, seen)  # fmt: skip
+            changed[again] |= ch
     return counts.reshape(m, -1).sum(axis=1), changed.reshape(m, -1).astype(bool)
+
+
+_ALL = np.zeros(0, np.uint8)
+"""``only`` of the fusion kernel: every brick."""
+
+
+def _block_of(bricks: np.ndarray, nb: int) -> np.ndarray:
+    """Fusion block item (``j nbl^3 + block``) of brick items ``j nb^3 + brick``."""
+    j, b = np.divmod(bricks, nb**3)
+    nbl = -(-nb // 2)
+    bx, by, bz = b // (nb * nb) // 2, (b // nb) % nb // 2, b % nb // 2
+    return j * nbl**3 + (bx * nbl + by) * nbl + bz
+
+
+def _popcount(bits: np.ndarray) -> np.ndarray:
+    """Set bits of each uint64."""
+    return np.unpackbits(bits.view(np.uint8).reshape(-1, 8), axis=1).sum(axis=1)
 
 
 def changed_world_boxes(
@@ -236,7 +260,8 @@ def fuse_torch(
     tau: float,
     depth_range_m: tuple[float, float],
 ) -> np.ndarray:
-    """The fusion as torch ops on the prior's device (reference and GPU path); per-slot hits."""
+    """The fusion as torch ops on the prior's device (reference and GPU path), on dense copies
+    of the fields' grids that replace their bricks afterwards; per-slot hits."""
     dev = prior.device
     p_F = grid_points_F(prior).to(dev)
     depth_t = torch.from_numpy(depth).to(dev)
@@ -246,7 +271,8 @@ def fuse_torch(
     tau32 = torch.tensor(tau, dtype=torch.float32)
     wmax = int(prior.cfg.max_weight)
     hits = np.zeros(slots.numel(), np.int64)
-    for j, f in enumerate(slots.tolist()):
+    g = prior.dense(slots)
+    for j in range(slots.numel()):
         R = torch.from_numpy(T_C_F[j, :3, :3].astype(np.float32)).to(dev)
         t = torch.from_numpy(T_C_F[j, :3, 3].astype(np.float32)).to(dev)
         p_C = p_F @ R.T + t
@@ -267,20 +293,22 @@ def fuse_torch(
         if not hits[j]:
             continue
         s = torch.clamp(sdf[idx] / tau32, max=1.0)
-        w = prior.weight[f, idx].to(torch.int64)
+        w = g.weight[j, idx].to(torch.int64)
         wf = w.to(torch.float32)
-        old = prior.tsdf[f, idx].to(torch.float32) * np.float32(1.0 / TSDF_SCALE)
+        old = g.tsdf[j, idx].to(torch.float32) * np.float32(1.0 / TSDF_SCALE)
         new = (old * wf + s) / (wf + 1.0)
-        prior.tsdf[f, idx] = torch.floor(new * np.float32(TSDF_SCALE) + 0.5).to(torch.int16)
-        prior.weight[f, idx] = torch.clamp(w + 1, max=wmax).to(torch.uint8)
+        g.tsdf[j, idx] = torch.floor(new * np.float32(TSDF_SCALE) + 0.5).to(torch.int16)
+        g.weight[j, idx] = torch.clamp(w + 1, max=wmax).to(torch.uint8)
         if prior.color:
             near = idx[sdf[idx].abs() < tau32]
-            cw = prior.color_weight[f, near].to(torch.int64)
+            cw = g.color_weight[j, near].to(torch.int64)
             cwf = cw.to(torch.float32)[:, None]
             x = image_t[vi[near], ui[near]].to(torch.float32)
-            o = prior.rgb[f, near].to(torch.float32)
-            prior.rgb[f, near] = torch.floor((o * cwf + x) / (cwf + 1.0) + 0.5).to(torch.uint8)
-            prior.color_weight[f, near] = torch.clamp(cw + 1, max=wmax).to(torch.uint8)
+            o = g.rgb[j, near].to(torch.float32)
+            g.rgb[j, near] = torch.floor((o * cwf + x) / (cwf + 1.0) + 0.5).to(torch.uint8)
+            g.color_weight[j, near] = torch.clamp(cw + 1, max=wmax).to(torch.uint8)
+    if hits.any():
+        prior.store_dense(slots, *g)
     return hits
 
 

@@ -13,6 +13,7 @@ import numpy as np
 import torch
 
 from ngm_service.map.prior import TSDF_SCALE
+from ngm_service.map.prior_bricks import BRICK, UNOBSERVED
 from ngm_service.queries import mesh_blocks as mb
 
 NEAR_S = 0.35
@@ -143,8 +144,7 @@ def _mark(bank: Any, grid: mb.Grid, ids: torch.Tensor, sub: int, lo_b: Any, hi_b
     extent = (hi_b - lo_b + 1) * nc
     out = np.zeros(int(np.prod(extent)), np.uint8)
     ok = cpu_kernels.run_kernel(
-        "surface cells", numba_surface.mark_surface_cells,
-        prior.tsdf.numpy().reshape(-1), prior.weight.numpy().reshape(-1),
+        "surface cells", numba_surface.mark_surface_cells, prior.kernel_arrays(False),
         np.ascontiguousarray(ids.cpu().numpy(), np.int64),
         np.ascontiguousarray(bank.T_W_F.double().cpu().numpy()), int(prior.n),
         float(prior.spacing_m), float(prior.radius_m), int(NEAR_S * TSDF_SCALE), reach,
@@ -163,12 +163,9 @@ def _near_blocks(bank: Any, grid: mb.Grid, ids: torch.Tensor) -> np.ndarray:
     """Torch/numpy path of :func:`prior_surface_blocks`: whole blocks."""
     prior = bank.prior
     limit = int(NEAR_S * TSDF_SCALE)
-    near = (prior.weight[ids] > 0) & (prior.tsdf[ids].abs() < limit)  # [F, n^3]
-    row, flat = torch.nonzero(near, as_tuple=True)
+    ijk, row = _near_points(prior, ids, limit)
     if row.numel() == 0:
         return np.empty((0, 3), np.int64)
-    n = prior.n
-    ijk = torch.stack([flat // (n * n), (flat // n) % n, flat % n], dim=1).double()
     p_F = ijk * prior.spacing_m - prior.radius_m
     T = bank.T_W_F[ids].double()[row]  # [P, 4, 4]
     p_W = (torch.einsum("pij,pj->pi", T[:, :3, :3], p_F) + T[:, :3, 3]).cpu().numpy()
@@ -177,6 +174,30 @@ def _near_blocks(bank: Any, grid: mb.Grid, ids: torch.Tensor) -> np.ndarray:
     keys = np.floor((p_W[:, None, :] + corners[None]) / grid.block_m).astype(np.int64)
     # unique rows, x-major sorted; no dense grid over the map's extent (kilometres apart)
     return np.unique(keys.reshape(-1, 3), axis=0)
+
+
+def _near_points(prior: Any, ids: torch.Tensor, limit: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Grid indices (float64 ``[P, 3]``) of the observed points of fields ``ids`` with
+    ``|tsdf| < limit``, and the row in ``ids`` of each: only surface bricks hold such
+    points (``map.prior_bricks``)."""
+    bricks = prior.bricks
+    table = bricks.table[ids].long()  # [F, nb^3]
+    row, b = torch.nonzero(table >= 0, as_tuple=True)
+    e = table[row, b]
+    t = bricks.surface.arrays["tsdf"][e]  # [k, 64]
+    near = (t != UNOBSERVED) & (t.int().abs() < limit)
+    k, lo = torch.nonzero(near, as_tuple=True)
+    nb, B = bricks.nb, BRICK
+    bk = b[k]
+    ijk = torch.stack(
+        [
+            (bk // (nb * nb)) * B + lo // (B * B),
+            ((bk // nb) % nb) * B + (lo // B) % B,
+            (bk % nb) * B + lo % B,
+        ],
+        dim=1,
+    )
+    return ijk.double(), row[k]
 
 
 def prior_block_volumes(
@@ -224,8 +245,8 @@ def prior_block_volumes(
         np.ascontiguousarray(bank.centers_W().cpu().numpy(), np.float64),
         np.ascontiguousarray(bank.T_W_F.cpu().numpy(), f32), f32(bank.radius_m), float(search),
         f32(0.5 / bank.radius_m), f32(cfg.distance_factor), f32(cfg.skip_weight),
-        f32(bank.truncation_m), prior.tsdf.numpy().reshape(-1), prior.weight.numpy().reshape(-1),
-        int(prior.n), np.ascontiguousarray(masks, np.uint8), int(sub), out,
+        f32(bank.truncation_m), prior.kernel_arrays(False), int(prior.n),
+        np.ascontiguousarray(masks, np.uint8), int(sub), out,
     )  # fmt: skip
     return out
 
@@ -257,7 +278,7 @@ def prior_gradient(
             pts.numpy(), ids.numpy().astype(np.int64), dist.numpy().astype(f32),
             np.ascontiguousarray(bank.T_W_F.cpu().numpy(), f32), f32(0.5 / bank.radius_m),
             f32(cfg.distance_factor), f32(cfg.skip_weight), f32(eps_m),
-            prior.tsdf.numpy().reshape(-1), prior.weight.numpy().reshape(-1), int(prior.n), grad,
+            prior.kernel_arrays(False), int(prior.n), grad,
         )  # fmt: skip
         return torch.from_numpy(grad)
     p = p_W.detach().float()

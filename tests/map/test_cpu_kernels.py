@@ -215,8 +215,7 @@ def test_kernel_skips_only_the_networks_of_fields_that_never_trained() -> None:
     )
     bank = FieldBank(cfg, "cpu", seed=1)
     ids = bank.add_fields(torch.tensor([[0.0, 0, 0], [1, 0, 0], [0, 1.5, 0]]), [0, 0, 1])
-    bank.prior.weight[ids] = 1  # observed everywhere, s = 0.2
-    bank.prior.tsdf[ids] = int(0.2 * 32767)
+    bank.prior.store_dense(ids, int(0.2 * 32767), 1)  # observed everywhere, s = 0.2
     trained = ids[:2]
     g = torch.Generator().manual_seed(4)
     bank.params["w2"][trained] = torch.randn(2, *bank.params["w2"].shape[1:], generator=g)

@@ -24,6 +24,11 @@ def prior(voxel: float = 0.25, color: bool = True, slots: int = 2) -> FieldPrior
     return p
 
 
+def grids(p: FieldPrior):
+    """Dense copies of every slot's grids."""
+    return p.dense(torch.arange(p.capacity))
+
+
 def test_grid_points_never_coarser_than_the_voxel() -> None:
     assert grid_points(1.0, 0.25) == 9
     assert grid_points(1.0, 0.032) == 64  # spacing 2 / 63 = 3.17 cm
@@ -36,8 +41,7 @@ def test_sample_is_exact_for_a_linear_field_and_zero_outside_the_cube() -> None:
     n = p.n
     i, j, k = np.meshgrid(*[np.arange(n)] * 3, indexing="ij")
     s = (0.1 * i - 0.05 * j + 0.02 * k - 0.3).reshape(-1)  # within [-1, 1]
-    p.tsdf[1] = torch.from_numpy(np.round(s * TSDF_SCALE).astype(np.int16))
-    p.weight[1] = 3
+    p.store_dense([1], torch.from_numpy(np.round(s * TSDF_SCALE).astype(np.int16))[None], 3)
     u = torch.rand(500, 3, generator=torch.Generator().manual_seed(0))
     g = u.double() * (n - 1)
     want = 0.1 * g[:, 0] - 0.05 * g[:, 1] + 0.02 * g[:, 2] - 0.3
@@ -53,9 +57,9 @@ def test_sample_is_exact_for_a_linear_field_and_zero_outside_the_cube() -> None:
 
 def test_sample_renormalises_over_the_observed_corners() -> None:
     p = prior()
-    p.tsdf[0] = int(0.5 * TSDF_SCALE)
-    p.weight[0, 0] = 1  # only grid point (0, 0, 0) observed
-    p.mark_unobserved()
+    weight = torch.zeros(1, p.n**3, dtype=torch.uint8)
+    weight[0, 0] = 1  # only grid point (0, 0, 0) observed
+    p.store_dense([0], int(0.5 * TSDF_SCALE), weight)
     u = torch.tensor([[0.25, 0.5, 0.0]]) / (p.n - 1)  # in the first cell
     s, _, cov = p.sample(torch.zeros(1, dtype=torch.long), u)
     assert cov.item() == pytest.approx(0.75 * 0.5 * 1.0)
@@ -73,12 +77,18 @@ def test_kernel_sample_equals_the_torch_reference(color: bool) -> None:
         pytest.skip("numba kernels unavailable")
     p = prior(0.1, color, 4)
     g = torch.Generator().manual_seed(1)
-    p.tsdf[:] = torch.randint(-32767, 32768, p.tsdf.shape, generator=g).to(torch.int16)
-    p.weight[:] = torch.randint(0, 3, p.weight.shape, generator=g).to(torch.uint8)
-    p.mark_unobserved()
+    shape = (4, p.n**3)
+    tsdf = torch.randint(-32767, 32768, shape, generator=g).to(torch.int16)
+    tsdf[1, p.n**3 // 3 :] = TSDF_SCALE  # free space: bricks that hold only counts
+    weight = torch.randint(0, 3, shape, generator=g).to(torch.uint8)
+    weight[3] = 0  # a slot never observed
+    weight[2, : p.n**3 // 2] = 0
+    rgb = torch.randint(0, 256, (*shape, 3), generator=g).to(torch.uint8) if color else None
+    cw = torch.randint(0, 2, shape, generator=g).to(torch.uint8) if color else None
     if color:
-        p.rgb[:] = torch.randint(0, 256, p.rgb.shape, generator=g).to(torch.uint8)
-        p.color_weight[:] = torch.randint(0, 2, p.color_weight.shape, generator=g).to(torch.uint8)
+        cw[1, p.n**3 // 3 :] = 0
+    p.store_dense(torch.arange(4), tsdf, weight, rgb, cw)
+    assert p.bricks.free.used() > 0 and p.bricks.surface.used() > 0
     field = torch.randint(0, 4, (5000,), generator=g)
     u = torch.rand(5000, 3, generator=g) * 1.2 - 0.1  # some outside the cube
     for with_color in (True, False):
@@ -145,11 +155,13 @@ def test_numba_fusion_equals_the_torch_reference(color: bool) -> None:
         hb = prior_fusion.fuse_torch(b, ids, T_C_F, k, depth, rgb, TAU, (0.05, 10.0))
         np.testing.assert_array_equal(ha, hb)
         depth = depth * 1.01
-    assert torch.equal(a.weight, b.weight)
-    assert (a.tsdf.int() - b.tsdf.int()).abs().max() <= 1
+    ga, gb = grids(a), grids(b)
+    assert torch.equal(ga.weight, gb.weight)
+    assert (ga.tsdf.int() - gb.tsdf.int()).abs().max() <= 1
     if color:
-        assert torch.equal(a.color_weight, b.color_weight)
-        assert (a.rgb.int() - b.rgb.int()).abs().max() <= 1
+        assert torch.equal(ga.color_weight, gb.color_weight)
+        assert (ga.rgb.int() - gb.rgb.int()).abs().max() <= 1
+    assert a.bricks.free.used() > 0, "free space is kept as counts only"
 
 
 def test_repair_keyframe_by_keyframe_equals_field_by_field() -> None:
@@ -176,8 +188,8 @@ def test_repair_keyframe_by_keyframe_equals_field_by_field() -> None:
     together = refuse_slots(a, [0, 1, 2], T_W_F, views.get, TAU, (0.05, 10.0))
     one_by_one = sum(refuse_slot(b, s, T_W_F, views.get, TAU, (0.05, 10.0)) for s in range(3))
     assert together == one_by_one == 7
-    for name in ("tsdf", "weight", "rgb", "color_weight"):
-        assert torch.equal(getattr(a, name), getattr(b, name)), name
+    for name, x, y in zip(grids(a)._fields, grids(a), grids(b), strict=True):
+        assert torch.equal(x, y), name
     assert {s: sorted(c) for s, c in a.contributors.items()} == {0: [0, 1], 1: [0, 2], 2: [0, 1, 2]}
 
 
@@ -191,13 +203,14 @@ def test_fusion_reports_boxes_around_every_value_it_changed() -> None:
     T_W_F = torch.eye(4).repeat(2, 1, 1)
     T_W_F[:, :3, 3] = torch.tensor([[0.0, 0.0, 1.5], [0.6, 0.0, 1.2]])
     prior_fusion.fuse_keyframe(p, ids, T_W_F, T_W_C, k, depth, rgb, TAU, (0.05, 10.0))
-    before = [t.clone() for t in (p.tsdf, p.weight, p.rgb)]
+    before = grids(p)
     boxes: list[np.ndarray] = []
     nearer = depth.copy()
     nearer[:, : k.width // 3] -= 0.04  # a third of the wall seen 4 cm nearer
     prior_fusion.fuse_keyframe(p, ids, T_W_F, T_W_C, k, nearer, rgb, TAU, (0.05, 10.0), 1, boxes)
-    changed = (p.tsdf != before[0]) | (p.weight != before[1]) & (before[1] == 0)
-    changed |= (p.rgb != before[2]).any(-1)
+    after = grids(p)
+    changed = (after.tsdf != before.tsdf) | (after.weight != before.weight) & (before.weight == 0)
+    changed |= (after.rgb != before.rgb).any(-1)
     grid = prior_fusion.grid_points_F(p).double()  # [n^3, 3] field frame
     box = np.concatenate(boxes)
     assert len(box) > 0
@@ -257,8 +270,7 @@ def test_bank_outputs_are_prior_plus_a_residual_that_starts_at_zero() -> None:
     ids = b.add_fields(torch.zeros(3, 3), [0, 0, 0])  # grows past the initial capacity
     assert b.prior.capacity == b.capacity >= 3
     assert torch.all(b.params["w2"][ids] == 0) and torch.all(b.params["b2"][ids] == 0)
-    b.prior.tsdf[ids] = int(0.25 * TSDF_SCALE)
-    b.prior.weight[ids] = 1
+    b.prior.store_dense(ids, int(0.25 * TSDF_SCALE), 1)
     p_W = torch.rand(3, 10, 3) - 0.5
     out, cov = b.forward(ids, p_W, with_coverage=True)
     torch.testing.assert_close(out[..., 3], torch.full((3, 10), 0.25), atol=1e-4, rtol=0)
@@ -271,12 +283,13 @@ def test_bank_outputs_are_prior_plus_a_residual_that_starts_at_zero() -> None:
 def test_bank_state_round_trip_and_mismatch() -> None:
     b = bank()
     ids = b.add_fields(torch.zeros(1, 3), [0])
-    b.prior.weight[ids] = 2
+    b.prior.store_dense(ids, 100, 2)
     b.prior.note_contributor(int(ids[0]), 9, np.eye(4))
     state = b.state_dict()
     c = bank()
     c.load_state_dict(state)
-    assert torch.equal(c.prior.weight, b.prior.weight)
+    for x, y in zip(grids(c.prior), grids(b.prior), strict=True):
+        assert torch.equal(x, y)
     assert list(c.prior.contributors[int(ids[0])]) == [9]
     with pytest.raises(IncompatibleState, match=r"prior\.enabled"):
         bank(prior_on=False).load_state_dict(state)
