@@ -13,6 +13,7 @@ from ngm_service.bench.first_start import add_first_start_parser
 from ngm_service.bench.live import add_live_parser
 from ngm_service.bench.loop import add_loop_parser
 from ngm_service.bench.scale import add_scale_parser
+from ngm_service.bench.slam import add_slam_parser
 from ngm_service.bench.soak import add_soak_parser
 from ngm_service.bench.speed import add_speed_parser
 from ngm_service.bench.suite import add_suite_parser
@@ -102,6 +103,7 @@ def build_parser() -> argparse.ArgumentParser:
     add_ablation_parser(sub)
     add_soak_parser(sub)
     add_first_start_parser(sub)
+    add_slam_parser(sub)
     for name in NOT_IMPLEMENTED:
         s = sub.add_parser(name, help="not implemented yet")
         s.add_argument("rest", nargs=argparse.REMAINDER)
@@ -115,7 +117,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"ngm-bench {args.command}: not implemented yet", file=sys.stderr)
         return EXIT_NOT_IMPLEMENTED
     if args.command in (
-        "speed", "scale", "loop", "live", "suite", "ablation", "soak", "first-start"
+        "speed", "scale", "loop", "live", "suite", "ablation", "soak", "first-start", "slam"
     ):  # fmt: skip
         return args.run(args) or 0
     if args.command == "query":

@@ -138,7 +138,7 @@ def _run_tiny_prior(npk: ModuleType, nsf: ModuleType) -> None:
     z64, z8 = np.zeros(1, np.int64), np.zeros(1, u8)
     npk.fuse(
         pg, z64, z64, np.zeros(0, u8), T_C_F, np.ones(4, f32), np.zeros((1, 1), f32),
-        np.zeros((1, 1, 3), u8), np.zeros((1, 1), f32), 8, n, f32(1.0), f32(0.5), f32(0.1),
+        np.zeros((1, 1, 3), u8), np.zeros((1, 1, 2), f32), 8, n, f32(1.0), f32(0.5), f32(0.1),
         f32(0.1), f32(1.0), 8, True, z64.copy(), z8.copy(), z8.copy(), np.zeros(1, np.uint64),
     )  # fmt: skip
     T_W_F = np.eye(4, dtype=f32)[None]
@@ -159,7 +159,7 @@ def _run_tiny_prior(npk: ModuleType, nsf: ModuleType) -> None:
         z64, np.zeros((1, 3), f32), n, pg, True, np.zeros(1, f32), np.zeros((1, 3), f32),
         np.zeros(1, f32),
     )  # fmt: skip
-    npk.depth_tiles(np.zeros((1, 1), f32), f32(0.1), f32(10.0), 8, np.zeros((1, 1), f32))
+    npk.depth_tiles(np.zeros((1, 1), f32), f32(0.1), f32(10.0), 8, np.zeros((1, 1, 2), f32))
 
 
 def _tiny_grids() -> tuple[Any, ...]:

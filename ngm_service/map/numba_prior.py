@@ -61,21 +61,29 @@ _BRICK = BRICK
 _CELLS = BRICK_CELLS
 
 
+MAY_CHANGE, ALL_FREE = 1, 2
+"""What ``_block_view`` says of a block besides 0 (nothing in it can change)."""
+_FREE_MARGIN = _F32(1e-3)
+"""Relative margin on tau of the all-free test (float rounding of the points' depths)."""
+
+
 @njit(inline="always")
-def _block_visible(R, x0, y0, z0, m0, m1, m2, radius, spacing, fx, fy, cx, cy, W, H, dmin,
-                   tau, tile, tiles_max):  # fmt: skip
-    """False when a block of grid points cannot change: behind the camera, outside the image,
+def _block_view(R, x0, y0, z0, m0, m1, m2, radius, spacing, fx, fy, cx, cy, W, H, dmin,
+                tau, tile, tiles):  # fmt: skip
+    """0 when a block of grid points cannot change: behind the camera, outside the image,
     over pixels without valid depth, or wholly more than tau behind the deepest surface seen
-    over its footprint (``tiles_max``: deepest valid depth of each ``tile``-pixel tile)."""
+    over its footprint; ``ALL_FREE`` when every point projects into the image onto valid depth
+    at least tau beyond it (each gets ``s = 1``, no colour: no need to project them one by
+    one); else ``MAY_CHANGE``. ``tiles``: float32 ``[th, tw, 2]`` of ``depth_tiles``."""
     u0, u1, v0, v1 = np.inf, -np.inf, np.inf, -np.inf
-    zmin = np.inf
+    zmin, zmax = np.inf, -np.inf
     unbounded = False
     for c in range(8):
         px = -radius + _F32(x0 + (m0 - 1) * (c >> 2)) * spacing
         py = -radius + _F32(y0 + (m1 - 1) * ((c >> 1) & 1)) * spacing
         pz = -radius + _F32(z0 + (m2 - 1) * (c & 1)) * spacing
         zc = R[2, 0] * px + R[2, 1] * py + R[2, 2] * pz + R[2, 3]
-        zmin = min(zmin, zc)
+        zmin, zmax = min(zmin, zc), max(zmax, zc)
         if not zc > dmin:
             unbounded = True  # a corner at or behind the near plane: any pixel may be hit
             continue
@@ -85,22 +93,29 @@ def _block_visible(R, x0, y0, z0, m0, m1, m2, radius, spacing, fx, fy, cx, cy, W
         u0, u1, v0, v1 = min(u0, u), max(u1, u), min(v0, v), max(v1, v)
     if unbounded:
         if u1 < u0:  # every corner behind the near plane: nothing in the block is in front
-            return False
+            return 0
         u0, u1, v0, v1 = -1.0, np.float64(W), -1.0, np.float64(H)
-    # the box of the corners' projections holds every point's projection (convex hull)
+    # the box of the corners' projections holds every point's projection (convex hull);
+    # a point's pixel is its projection rounded, so all are in the image when the box is
+    # within half a pixel of it
+    inside = not unbounded and u0 >= -0.5 and u1 < W - 0.5 and v0 >= -0.5 and v1 < H - 0.5
     ua, ub = max(0, np.int64(np.floor(u0))), min(W - 1, np.int64(np.ceil(u1)))
     va, vb = max(0, np.int64(np.floor(v0))), min(H - 1, np.int64(np.ceil(v1)))
     if ua > ub or va > vb:
-        return False
-    deepest = _F32(0.0)
+        return 0
+    deepest, nearest = _F32(0.0), _F32(np.inf)
     for ty in range(va // tile, vb // tile + 1):
         for tx in range(ua // tile, ub // tile + 1):
-            deepest = max(deepest, tiles_max[ty, tx])
-    return deepest > 0 and zmin <= deepest + tau
+            deepest = max(deepest, tiles[ty, tx, 0])
+            nearest = min(nearest, tiles[ty, tx, 1])
+    if not (deepest > 0 and zmin <= deepest + tau):
+        return 0
+    free = inside and zmin > dmin and nearest - zmax >= tau * (_F32(1.0) + _FREE_MARGIN)
+    return ALL_FREE if free else MAY_CHANGE
 
 
 @njit(parallel=True, nogil=True, boundscheck=False, cache=True)
-def fuse(pg, slots, items, only, T_C_F, intr, depth, image, tiles_max, tile, n, spacing,
+def fuse(pg, slots, items, only, T_C_F, intr, depth, image, tiles, tile, n, spacing,
          radius, tau, dmin, dmax, wmax, use_color, counts, changed, need, seen_out):  # fmt: skip
     """Fuse one depth image into the blocks ``items`` of fields ``slots`` (projective TSDF).
 
@@ -119,7 +134,7 @@ def fuse(pg, slots, items, only, T_C_F, intr, depth, image, tiles_max, tile, n, 
         T_C_F: float32 ``[m, 3, 4]`` camera from field.
         intr: float32 ``[4]`` fx, fy, cx, cy; depth: float32 ``[H, W]`` (0 = missing);
             image: uint8 ``[H, W, 3]``.
-        tiles_max, tile: float32 deepest valid depth of every ``tile`` x ``tile`` pixels.
+        tiles, tile: ``depth_tiles`` of every ``tile`` x ``tile`` pixels.
         n, spacing, radius: grid points per axis, their spacing and the field radius.
         tau, dmin, dmax: truncation and valid depth range, metres; wmax: weight cap.
         counts: int64 ``[m nb^3]`` updated grid points per brick (written where visited).
@@ -138,8 +153,8 @@ def fuse(pg, slots, items, only, T_C_F, intr, depth, image, tiles_max, tile, n, 
         R = T_C_F[j]
         changed[it] = 0
         m0, m1, m2 = min(8, n - 4 * X), min(8, n - 4 * Y), min(8, n - 4 * Z)
-        if not _block_visible(R, 4 * X, 4 * Y, 4 * Z, m0, m1, m2, radius, spacing, fx, fy, cx,
-                              cy, W, H, dmin, tau, tile, tiles_max):  # fmt: skip
+        if not _block_view(R, 4 * X, 4 * Y, 4 * Z, m0, m1, m2, radius, spacing, fx, fy, cx, cy,
+                           W, H, dmin, tau, tile, tiles):  # fmt: skip
             continue
         for sub in range(8):
             bx, by, bz = X + (sub >> 2), Y + ((sub >> 1) & 1), Z + (sub & 1)
@@ -151,13 +166,18 @@ def fuse(pg, slots, items, only, T_C_F, intr, depth, image, tiles_max, tile, n, 
                 continue
             x0, y0, z0 = bx * _BRICK, by * _BRICK, bz * _BRICK
             k0, k1, k2 = min(_BRICK, n - x0), min(_BRICK, n - y0), min(_BRICK, n - z0)
-            if not _block_visible(R, x0, y0, z0, k0, k1, k2, radius, spacing, fx, fy, cx, cy,
-                                  W, H, dmin, tau, tile, tiles_max):  # fmt: skip
+            view = _block_view(R, x0, y0, z0, k0, k1, k2, radius, spacing, fx, fy, cx, cy, W, H,
+                               dmin, tau, tile, tiles)  # fmt: skip
+            if not view:
                 continue
             e = np.int64(pg[0][slots[j] * per + b])
-            hits, seen, surf, ch = _fuse_brick(pg, e, R, x0, y0, z0, k0, k1, k2, spacing,
-                                               radius, fx, fy, cx, cy, W, H, depth, image, tau,
-                                               dmin, dmax, wmax, use_color)  # fmt: skip
+            if view == ALL_FREE:
+                hits, seen, surf, ch = _free_brick(pg, e, x0, y0, z0, k0, k1, k2, image, wmax,
+                                                   use_color)  # fmt: skip
+            else:
+                hits, seen, surf, ch = _fuse_brick(pg, e, R, x0, y0, z0, k0, k1, k2, spacing,
+                                                   radius, fx, fy, cx, cy, W, H, depth, image,
+                                                   tau, dmin, dmax, wmax, use_color)  # fmt: skip
             if e < 0 and hits > 0:
                 if surf or e == -1:
                     need[bi] = 2 if surf else 1
@@ -167,6 +187,25 @@ def fuse(pg, slots, items, only, T_C_F, intr, depth, image, tiles_max, tile, n, 
             counts[bi] = hits
             if ch:
                 changed[it] = 1
+
+
+@njit(inline="always")
+def _free_brick(pg, e, x0, y0, z0, m0, m1, m2, image, wmax, use_color):
+    """``_fuse_brick`` of a brick whose every point sees free space (``s = 1``, no colour)."""
+    hits, seen, ch = 0, np.uint64(0), False
+    one = _F32(1.0)
+    for x in range(x0, x0 + m0):
+        for y in range(y0, y0 + m1):
+            for z in range(z0, z0 + m2):
+                lo = local(x, y, z)
+                hits += 1
+                if e >= 0:
+                    if _update_voxel(pg[1], pg[2], pg[3], pg[4], e * _CELLS + lo, one, False,
+                                     image, 0, 0, wmax, use_color):  # fmt: skip
+                        ch = True
+                else:
+                    seen |= np.uint64(1) << np.uint64(lo)
+    return hits, seen, False, ch
 
 
 @njit(inline="always")
@@ -230,18 +269,24 @@ def _count_free(fw, row, seen, wmax):
 
 @njit(parallel=True, nogil=True, boundscheck=False, cache=True)
 def depth_tiles(depth, dmin, dmax, tile, out):
-    """Deepest valid depth (``dmin < d <= dmax``, else 0) of each ``tile`` x ``tile`` pixel
-    tile: ``out`` float32 ``[ceil(H / tile), ceil(W / tile)]``, written (the fusion kernel's
-    culling input; as numpy ops 1.8 ms for a 640x360 image)."""
+    """Per ``tile`` x ``tile`` pixel tile: ``out[..., 0]`` its deepest valid depth (``dmin <
+    d <= dmax``; 0: none) and ``out[..., 1]`` its nearest depth where every pixel is valid
+    (0 otherwise); ``out`` float32 ``[ceil(H / tile), ceil(W / tile), 2]``, written (the fusion
+    kernel's culling input; as numpy ops 1.8 ms for a 640x360 image)."""
     H, W = depth.shape
     for tv in prange(out.shape[0]):
         for tu in range(out.shape[1]):
-            out[tv, tu] = 0.0
+            out[tv, tu, 0], out[tv, tu, 1] = 0.0, np.inf
         for v in range(tv * tile, min(H, (tv + 1) * tile)):
             for tu in range(out.shape[1]):
-                m = out[tv, tu]
+                deep, near = out[tv, tu, 0], out[tv, tu, 1]
                 for u in range(tu * tile, min(W, (tu + 1) * tile)):
                     d = depth[v, u]
-                    if d > dmin and d <= dmax and d > m:
-                        m = d
-                out[tv, tu] = m
+                    if d > dmin and d <= dmax:
+                        deep, near = max(deep, d), min(near, d)
+                    else:
+                        near = -np.inf
+                out[tv, tu, 0], out[tv, tu, 1] = deep, near
+        for tu in range(out.shape[1]):
+            if not out[tv, tu, 1] > 0:
+                out[tv, tu, 1] = 0.0

@@ -232,10 +232,11 @@ _TILE = 8
 def _depth_tiles(
     depth: np.ndarray, depth_range_m: tuple[float, float], kernels: Any
 ) -> tuple[np.ndarray, int]:
-    """float32 ``[ceil(H / 8), ceil(W / 8)]`` deepest valid depth of each 8 x 8 tile (0: none),
-    and the tile size, by the numba kernel of ``kernels`` (``map.numba_prior``)."""
+    """float32 ``[ceil(H / 8), ceil(W / 8), 2]`` deepest valid depth of each 8 x 8 tile (0:
+    none) and its nearest where all are valid (0: not all), and the tile size, by the numba
+    kernel of ``kernels`` (``map.numba_prior.depth_tiles``)."""
     H, W = depth.shape
-    out = np.empty((-(-H // _TILE), -(-W // _TILE)), np.float32)
+    out = np.empty((-(-H // _TILE), -(-W // _TILE), 2), np.float32)
     lo, hi = (np.float32(v) for v in depth_range_m)
     kernels.depth_tiles(np.ascontiguousarray(depth, np.float32), lo, hi, _TILE, out)
     return out, _TILE
