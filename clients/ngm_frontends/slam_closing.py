@@ -1,0 +1,92 @@
+"""Loop closing beside tracking: detection in a worker thread, the graph optimised on a hit.
+
+Each new keyframe is handed to one worker thread (``slam_loops.LoopDetector``: ORB features,
+candidates, PnP + dense verification, with its own tracker), so tracking keeps the sensor
+rate while a closure is verified. The tracking thread collects finished detections at its
+next frame (:meth:`LoopCloser.poll`): an accepted closure becomes an uncertain loop edge, the
+graph is optimised (``slam_graph``) and the new keyframe poses come back for the front-end to
+apply and to send as one graph update.
+"""
+
+from __future__ import annotations
+
+from concurrent.futures import Future, ThreadPoolExecutor
+
+import numpy as np
+
+from ngm_frontends.slam_graph import Edge, KeyframeGraph
+from ngm_frontends.slam_loops import LoopClosure, LoopConfig, LoopDetector
+from ngm_frontends.slam_tracking import Tracker, TrackFrame, TrackingConfig
+
+
+class LoopCloser:
+    """Loop detection in a worker thread and the keyframe graph (see the module docstring).
+
+    Args:
+        cfg: Loop-closure settings; tracking: settings of the verifying tracker.
+    """
+
+    def __init__(self, cfg: LoopConfig, tracking: TrackingConfig):
+        self.detector = LoopDetector(Tracker(tracking), cfg)
+        self.graph = KeyframeGraph()
+        self.closures: list[LoopClosure] = []
+        self.pruned = 0
+        self._pool = ThreadPoolExecutor(1, thread_name_prefix="ngm-slam-loops")
+        self._pending: list[Future] = []
+
+    @property
+    def accepted(self) -> int:
+        return sum(c.accepted for c in self.closures)
+
+    @property
+    def rejected(self) -> int:
+        return sum(not c.accepted for c in self.closures)
+
+    def add_keyframe(
+        self, keyframe_id: int, frame: TrackFrame, T_W_C: np.ndarray, edge: Edge | None
+    ) -> None:
+        """A new keyframe, the odometry edge that placed it, and a detection for it."""
+        self.graph.poses_W_C[keyframe_id] = np.asarray(T_W_C, np.float64)
+        if edge is not None:
+            self.graph.edges.append(edge)
+        poses = dict(self.graph.poses_W_C)
+        self._pending.append(self._pool.submit(self._detect, keyframe_id, frame, poses))
+
+    def _detect(self, keyframe_id: int, frame: TrackFrame, poses: dict) -> list[LoopClosure]:
+        d = self.detector
+        d.add(keyframe_id, frame)
+        out = []
+        for c in d.candidates(keyframe_id, poses):
+            r = d.verify(c, keyframe_id)
+            out.append(r)
+            if r.accepted:
+                break
+        return out
+
+    def poll(self, wait: bool = False) -> dict[int, np.ndarray] | None:
+        """Collect finished detections (all of them with ``wait``); after an accepted
+        closure, the optimised keyframe poses (else None)."""
+        done = [f for f in self._pending if wait or f.done()]
+        self._pending = [f for f in self._pending if f not in done]
+        hit = False
+        for f in done:
+            for c in f.result():
+                self.closures.append(c)
+                if c.accepted:
+                    self.graph.edges.append(self._loop_edge(c))
+                    hit = True
+        if not hit:
+            return None
+        poses, pruned = self.graph.optimise()
+        self.pruned += pruned
+        self.graph.poses_W_C.update(poses)
+        return poses
+
+    def _loop_edge(self, c: LoopClosure) -> Edge:
+        d = self.detector
+        info = d.tracker.information(d.frames[c.new], d.frames[c.candidate], c.T_C_N)
+        return Edge(c.new, c.candidate, c.T_C_N, info, loop=True)
+
+    def close(self) -> None:
+        """Stop the worker (pending detections are dropped)."""
+        self._pool.shutdown(wait=False, cancel_futures=True)

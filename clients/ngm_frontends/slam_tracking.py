@@ -1,0 +1,206 @@
+"""Frame-to-keyframe RGB-D odometry for ``ngm-slam``, on Open3D's tensor pipeline.
+
+A frame is tracked against the current keyframe with
+``open3d.t.pipelines.odometry.rgbd_odometry_multi_scale`` (hybrid photometric + geometric
+term, three pyramid levels) at a reduced resolution (640x480 input tracked at 320x240: about
+4x cheaper, and the map is built from the full-resolution keyframes anyway), starting from a
+constant-velocity guess. The fit is judged by its fitness (the share of pixels with a valid
+correspondence) and inlier RMSE; a poor fit (or one Open3D gives up on: too few
+correspondences for its 6x6 system) is retried from the identity (a jerk that the velocity
+guess got wrong), then from the pose that ORB features and PnP-RANSAC give
+(``slam_features``: a motion too fast for the dense fit to converge from either), before
+the frame counts as not tracked.
+
+Frames of reference: ``T_K_F`` maps points of frame F into keyframe K (Open3D's
+``source_to_target`` with the frame as source), camera axes x right, y down, z forward.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class TrackingConfig:
+    """Odometry settings.
+
+    Attributes:
+        max_width: Frames are reduced by an integer factor to at most this width.
+        depth_max_m: Depth beyond this is ignored.
+        min_fitness: Below this share of pixels with a correspondence the fit is poor.
+        max_rmse_m: Above this inlier RMSE (metres) the fit is poor.
+        iterations: Gauss-Newton iterations per pyramid level (Open3D's order).
+        depth_outlier_m: Open3D's ``depth_outlier_trunc``: correspondences farther apart are
+            not used.
+        min_pnp_inliers: Fewest PnP inliers for the feature fallback to restart from.
+        max_jump_m, max_jump_deg: A fit farther than this from its guess is checked against
+            the other starts.
+    """
+
+    max_width: int = 320
+    depth_max_m: float = 6.0
+    min_fitness: float = 0.3
+    max_rmse_m: float = 0.05
+    iterations: tuple[int, ...] = (6, 4, 3)
+    depth_outlier_m: float = 0.07
+    min_pnp_inliers: int = 12
+    max_jump_m: float = 0.05
+    max_jump_deg: float = 3.0
+
+
+@dataclass
+class TrackFrame:
+    """A frame prepared for tracking (at the tracked resolution).
+
+    Attributes:
+        rgbd: ``open3d.t.geometry.RGBDImage`` (colour float32 in [0, 1], depth metres).
+        color: float32 ``[h, w, 3]`` colour in [0, 1].
+        depth_m: float32 ``[h, w]`` depth (0 = missing).
+        K: float64 ``[3, 3]`` intrinsics at that resolution.
+        features: ORB features (``slam_features``), computed when first needed.
+    """
+
+    rgbd: Any
+    color: np.ndarray
+    depth_m: np.ndarray
+    K: np.ndarray
+    features: Any = None
+
+
+@dataclass(frozen=True)
+class Odometry:
+    """One tracking result.
+
+    Attributes:
+        T_K_F: float64 ``[4, 4]`` frame to keyframe.
+        fitness: Share of the frame's pixels with a correspondence.
+        rmse_m: Inlier RMSE, metres.
+        ok: The fit passed the thresholds.
+    """
+
+    T_K_F: np.ndarray
+    fitness: float
+    rmse_m: float
+    ok: bool
+
+
+def reduce(
+    rgb: np.ndarray, depth_m: np.ndarray, K: np.ndarray, max_width: int
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``rgb`` (uint8 ``[H, W, 3]``), depth and intrinsics reduced by the smallest integer
+    factor that gives at most ``max_width`` pixels across: colour by block means, depth by
+    the block's nearest-to-centre pixel (means would blend foreground and background)."""
+    H, W = depth_m.shape
+    f = max(1, -(-W // max_width))
+    if f == 1:
+        return rgb.astype(np.float32) / 255.0, depth_m.astype(np.float32), K.astype(np.float64)
+    h, w = H // f, W // f
+    color = rgb[: h * f, : w * f].reshape(h, f, w, f, 3).astype(np.float32).mean(axis=(1, 3))
+    depth = np.ascontiguousarray(depth_m[f // 2 : h * f : f, f // 2 : w * f : f], np.float32)
+    Kr = K.astype(np.float64).copy()
+    Kr[0, 0], Kr[1, 1] = K[0, 0] / f, K[1, 1] / f
+    # pixel centres: full-res pixel x lies at reduced (x + 0.5) / f - 0.5; depth samples the
+    # pixel f // 2 of each block, a shift of at most half a full-res pixel (ignored)
+    Kr[0, 2], Kr[1, 2] = (K[0, 2] + 0.5) / f - 0.5, (K[1, 2] + 0.5) / f - 0.5
+    return np.ascontiguousarray(color / 255.0, np.float32), depth, Kr
+
+
+class Tracker:
+    """RGB-D odometry between prepared frames (see the module docstring).
+
+    Args:
+        cfg: Settings.
+
+    Raises:
+        ImportError: Open3D or OpenCV is not installed (``pip install
+            'neural-graph-map[slam]'``).
+    """
+
+    def __init__(self, cfg: TrackingConfig | None = None):
+        import open3d as o3d
+
+        from ngm_frontends.slam_features import FeatureTools
+
+        self.cfg = cfg or TrackingConfig()
+        self.features = FeatureTools()
+        self._o3d = o3d
+        od = o3d.t.pipelines.odometry
+        self._criteria = [od.OdometryConvergenceCriteria(int(i)) for i in self.cfg.iterations]
+        self._params = od.OdometryLossParams(depth_outlier_trunc=self.cfg.depth_outlier_m)
+
+    def prepare(self, rgb: np.ndarray, depth_m: np.ndarray, K: np.ndarray) -> TrackFrame:
+        """A frame at the tracked resolution (``K`` float ``[3, 3]`` of the input)."""
+        color, depth, Kr = reduce(rgb, depth_m, K, self.cfg.max_width)
+        depth = np.where(np.isfinite(depth) & (depth > 0), depth, 0).astype(np.float32)
+        img = self._o3d.t.geometry
+        rgbd = img.RGBDImage(img.Image(color), img.Image(depth))
+        return TrackFrame(rgbd, color, depth, Kr)
+
+    def track(self, frame: TrackFrame, keyframe: TrackFrame, T_K_F_guess: np.ndarray) -> Odometry:
+        """Odometry of ``frame`` against ``keyframe`` from a guess. A poor fit, or one that
+        lands far from the guess (dense odometry can slide to a wrong pose with a good-looking
+        fit, e.g. along the walls of a bare room), is retried from the identity and from the
+        PnP pose of their features; the good fit of lowest RMSE wins."""
+        first = self.fit(frame, keyframe, T_K_F_guess)
+        if first.ok and not self._jumped(first.T_K_F, T_K_F_guess):
+            return first
+        tried = [first]
+        if not np.allclose(T_K_F_guess, np.eye(4)):
+            tried.append(self.fit(frame, keyframe, np.eye(4)))
+        f = self.features
+        start, inliers = f.pnp(f.of(keyframe), f.of(frame), frame.K)
+        if inliers >= self.cfg.min_pnp_inliers:
+            tried.append(self.fit(frame, keyframe, start))
+        good = [o for o in tried if o.ok]
+        if good:
+            return min(good, key=lambda o: (o.rmse_m, -o.fitness))
+        return max(tried, key=lambda o: o.fitness)
+
+    def _jumped(self, T: np.ndarray, guess: np.ndarray) -> bool:
+        """Whether a fit moved farther from its guess than ``max_jump_m`` / ``max_jump_deg``."""
+        D = np.linalg.inv(guess) @ T
+        c = np.clip((np.trace(D[:3, :3]) - 1.0) / 2.0, -1.0, 1.0)
+        turned = np.degrees(np.arccos(c))
+        return bool(
+            np.linalg.norm(D[:3, 3]) > self.cfg.max_jump_m or turned > self.cfg.max_jump_deg
+        )
+
+    def fit(self, frame: TrackFrame, keyframe: TrackFrame, T_init: np.ndarray) -> Odometry:
+        """One dense fit of ``frame`` to ``keyframe`` from ``T_init`` (``T_K_F``)."""
+        o3d, cfg = self._o3d, self.cfg
+        try:
+            result = o3d.t.pipelines.odometry.rgbd_odometry_multi_scale(
+                frame.rgbd,
+                keyframe.rgbd,
+                o3d.core.Tensor(keyframe.K),
+                o3d.core.Tensor(np.asarray(T_init, np.float64)),
+                1.0,
+                cfg.depth_max_m,
+                self._criteria,
+                o3d.t.pipelines.odometry.Method.Hybrid,
+                self._params,
+            )
+        except RuntimeError:  # "Singular 6x6 linear system": too few correspondences
+            return Odometry(np.asarray(T_init, np.float64), 0.0, float("inf"), False)
+        T = result.transformation.numpy().astype(np.float64)
+        fitness, rmse = float(result.fitness), float(result.inlier_rmse)
+        ok = bool(np.isfinite(T).all() and fitness >= cfg.min_fitness and rmse <= cfg.max_rmse_m)
+        return Odometry(T, fitness, rmse, ok)
+
+    def information(self, frame: TrackFrame, keyframe: TrackFrame, T_K_F: np.ndarray) -> np.ndarray:
+        """float64 ``[6, 6]`` information matrix of an odometry edge (Open3D's, from the
+        depth correspondences within 3 cm)."""
+        o3d = self._o3d
+        info = o3d.t.pipelines.odometry.compute_odometry_information_matrix(
+            frame.rgbd.depth,
+            keyframe.rgbd.depth,
+            o3d.core.Tensor(keyframe.K),
+            o3d.core.Tensor(np.asarray(T_K_F, np.float64)),
+            0.03,
+            1.0,
+            self.cfg.depth_max_m,
+        )
+        return info.numpy().astype(np.float64)

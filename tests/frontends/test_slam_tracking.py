@@ -1,0 +1,79 @@
+"""The ``ngm-slam`` front-end without a service: odometry of synthetic frame pairs with known
+motion, the reduced resolution, keyframes and trajectory of a short sequence against ground
+truth, and lost tracking that stops the run instead of building a wrong map."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+pytest.importorskip("open3d")
+
+from ngm_frontends.slam import Frontend, SlamConfig, TrackingLost
+from ngm_frontends.slam_tracking import Tracker, reduce
+from ngm_service.datasets import open_dataset
+from ngm_service.datasets.se3 import rotation_angle_deg
+from ngm_service.eval.trajectory import ate
+
+SPEC = "synthetic:room?frames=120&width=320&height=240"
+
+
+def K_of(frame) -> np.ndarray:
+    k = frame.intrinsics
+    return np.array([[k.fx, 0, k.cx], [0, k.fy, k.cy], [0, 0, 1.0]])
+
+
+@pytest.mark.parametrize("noise", [0, 1])
+def test_odometry_recovers_a_known_motion(noise: int) -> None:
+    ds = open_dataset(f"{SPEC}&noise={noise}")
+    tracker = Tracker()
+    for i, j in ((10, 11), (50, 51), (70, 73)):  # 8 cm; 23 cm: from the ORB + PnP pose
+        a, b = ds[i], ds[j]
+        T_A_B = np.linalg.inv(a.T_W_C) @ b.T_W_C  # frame b in keyframe a
+        odo = tracker.track(tracker.prepare(b.rgb, b.depth_m, K_of(b)),
+                            tracker.prepare(a.rgb, a.depth_m, K_of(a)), np.eye(4))  # fmt: skip
+        assert odo.ok, (odo.fitness, odo.rmse_m)
+        err = np.linalg.inv(T_A_B) @ odo.T_K_F
+        assert np.linalg.norm(err[:3, 3]) < 0.01, f"frames {i}-{j}: {err[:3, 3]}"
+        assert float(rotation_angle_deg(err[:3, :3])) < 0.5
+
+
+def test_reduced_frames_project_points_where_the_full_ones_do() -> None:
+    rgb = np.zeros((480, 640, 3), np.uint8)
+    depth = np.ones((480, 640), np.float32)
+    K = np.array([[525.0, 0, 319.5], [0, 525.0, 239.5], [0, 0, 1]])
+    color, d, Kr = reduce(rgb, depth, K, 320)
+    assert color.shape == (240, 320, 3) and d.shape == (240, 320)
+    p = np.array([0.3, -0.2, 2.0])
+    full = (K @ p)[:2] / p[2]
+    half = (Kr @ p)[:2] / p[2]
+    np.testing.assert_allclose(half, (full + 0.5) / 2 - 0.5)
+
+
+def test_a_short_sequence_tracks_close_to_ground_truth() -> None:
+    ds = open_dataset(f"{SPEC}&noise=1")
+    sent: list[int] = []
+    front = Frontend(lambda kid, f, T: sent.append(kid), lambda f, T: None)
+    for i in range(60):
+        assert front.process(ds[i])
+    s = front.stats
+    assert s.tracked == 60 and s.lost == 0 and sent == list(range(s.keyframes))
+    assert 2 <= s.keyframes <= 30
+    gt = np.stack([ds[i].T_W_C for i in s.frame_ids])
+    r = ate(s.trajectory_W_C(), gt)
+    assert r.rmse_m < 0.03, r
+
+
+def test_frames_that_cannot_be_tracked_are_lost_and_then_stop_the_run() -> None:
+    ds = open_dataset(SPEC)
+    front = Frontend(lambda *a: None, lambda *a: None, SlamConfig(max_lost=3))
+    assert front.process(ds[0]) and front.process(ds[1])
+    blank = dataclasses.replace(ds[2], depth_m=np.zeros_like(ds[2].depth_m))  # no depth at all
+    assert not front.process(blank) and front.stats.lost == 1
+    assert front.process(ds[3]), "tracking resumes against the keyframe"
+    with pytest.raises(TrackingLost, match="3 frames in a row"):
+        for _ in range(3):
+            front.process(blank)
+    assert front.stats.lost == 4
