@@ -41,14 +41,22 @@ def prior_at(u0, u1, u2, f, n, pg, use_color, out):
     f0, f1, f2 = g0 - _F32(i0), g1 - _F32(i1), g2 - _F32(i2)
     cov, acc = _F32(0.0), _F32(0.0)
     ccov, r, g, b = _F32(0.0), _F32(0.0), _F32(0.0), _F32(0.0)
+    # the cell's eight corners in one brick (3 points in 4 along each axis): one table read
+    one = (i0 & 3) != 3 and (i1 & 3) != 3 and (i2 & 3) != 3
+    e1, l1 = entry(pg, f, i0, i1, i2), local(i0, i1, i2)
+    if one and e1 == -1:
+        return _F32(0.0)  # a brick never observed
     for c in range(8):
         d0, d1, d2 = c >> 2, (c >> 1) & 1, c & 1
         t0 = f0 if d0 else _F32(1.0) - f0
         t1 = f1 if d1 else _F32(1.0) - f1
         t2 = f2 if d2 else _F32(1.0) - f2
         wt = t0 * t1 * t2
-        x, y, z = i0 + d0, i1 + d1, i2 + d2
-        e, lo = entry(pg, f, x, y, z), local(x, y, z)
+        if one:
+            e, lo = e1, l1 + d0 * 16 + d1 * 4 + d2
+        else:
+            x, y, z = i0 + d0, i1 + d1, i2 + d2
+            e, lo = entry(pg, f, x, y, z), local(x, y, z)
         t = tsdf_of(pg, e, lo)
         if t != UNOBSERVED:  # (the weight array is not read: one array for the geometry)
             cov += wt
