@@ -69,4 +69,4 @@ def test_console_scripts_exist() -> None:
     from importlib.metadata import entry_points
 
     names = {ep.name for ep in entry_points(group="console_scripts")}
-    assert {"ngm-service", "ngm-replay", "ngm-eval", "ngm-bench"} <= names
+    assert {"ngm-service", "ngm-replay", "ngm-slam", "ngm-eval", "ngm-bench"} <= names
