@@ -224,7 +224,7 @@ class FieldPrior:
         colored = surf & (_flat(pool["color_weight"])[at] > 0) & inside[:, None]
         ac = tri * colored.to(tri.dtype)
         cc = ac.sum(dim=1)
-        col = _flat(pool["rgb"]).view(-1, 3)[at].to(g.dtype) * (1.0 / 255.0)  # [P, 8, 3]
+        col = _flat(pool["rgb"], 3).view(-1, 3)[at].to(g.dtype) * (1.0 / 255.0)  # [P, 8, 3]
         rgb = (ac[..., None] * col).sum(dim=1) / cc.clamp_min(1e-12)[:, None]
         rgb = torch.where(cc[:, None] > 0, rgb, torch.full_like(rgb, NO_DATA_RGB))
         return s, rgb, coverage
@@ -289,6 +289,7 @@ class FieldPrior:
         return self.bricks.memory_bytes()
 
 
-def _flat(t: Tensor) -> Tensor:
-    """``t`` flat, or one zero where it is empty (an index into it is then masked out)."""
-    return t.reshape(-1) if t.numel() else torch.zeros(1, dtype=t.dtype, device=t.device)
+def _flat(t: Tensor, width: int = 1) -> Tensor:
+    """``t`` flat, or ``width`` zeros (one row) where it is empty: an index into it is then
+    masked out, but must exist."""
+    return t.reshape(-1) if t.numel() else torch.zeros(width, dtype=t.dtype, device=t.device)

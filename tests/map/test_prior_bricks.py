@@ -129,3 +129,13 @@ def test_free_space_that_sees_a_surface_later_fuses_as_the_reference(color: bool
     for name, x, y in zip(a.dense(ids)._fields, a.dense(ids), b.dense(ids), strict=True):
         assert x.numel() == 0 or (x.int() - y.int()).abs().max() <= 1, name
     assert a.bricks.surface.used() * BRICK_CELLS < 2 * a.n**3
+
+
+def test_reads_of_a_prior_with_nothing_fused_yet() -> None:
+    """Before the first keyframe the pools are empty: the torch read (training's warm-up,
+    with a gradient) answers "no data" with and without colour."""
+    for color in (True, False):
+        p = prior(0.1, 2, color)
+        u = torch.rand(50, 3, requires_grad=True)
+        s, rgb, cov = p.sample(torch.zeros(50, dtype=torch.long), u)
+        assert torch.all(cov == 0) and torch.all(s == 1.0) and rgb.shape == (50, 3)
