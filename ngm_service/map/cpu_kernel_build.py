@@ -27,6 +27,7 @@ class _State:
         self.failed = False
         self.warned: set[str] = set()
         self.thread: threading.Thread | None = None  # a background load, once started
+        self.fusion = False  # the depth fusion kernels are compiled (they come first)
 
 
 _STATE = _State()
@@ -72,6 +73,13 @@ def loading() -> bool:
     return thread is not None and thread.is_alive()
 
 
+def fusion_ready() -> bool:
+    """Whether the depth fusion kernels (``numba_prior.fuse``, ``depth_tiles``) can run: they
+    compile first, so that keyframes are fused at full speed while the query kernels still
+    compile (the torch fusion is 20-50x slower; a first start's ingest fell behind on it)."""
+    return _STATE.fusion and not _STATE.failed
+
+
 def ready() -> ModuleType | None:
     """The compiled kernel module, or None (not installed, not prepared, or failed)."""
     return _STATE.module
@@ -92,6 +100,8 @@ def _compile() -> None:
         from ngm_service.map import numba_prior as npk
         from ngm_service.map import numba_surface as nsf
 
+        _run_tiny_fusion(npk)
+        _STATE.fusion = True
         _run_tiny(nk)
         _run_tiny_prior(npk, nsf)
         kernels = (
@@ -129,18 +139,24 @@ def _run_tiny(nk: ModuleType) -> None:
     )  # fmt: skip
 
 
-def _run_tiny_prior(npk: ModuleType, nsf: ModuleType) -> None:
-    """Compile the prior's kernels (``map.numba_prior``, ``map.numba_surface``) for the types
-    their callers pass."""
+def _run_tiny_fusion(npk: ModuleType) -> None:
+    """Compile the depth fusion kernels for the types ``prior_fusion`` passes."""
     f32, u8, n = np.float32, np.uint8, 2
-    pg = _tiny_grids()
-    T_C_F = np.zeros((1, 3, 4), f32)
     z64, z8 = np.zeros(1, np.int64), np.zeros(1, u8)
     npk.fuse(
-        pg, z64, z64, np.zeros(0, u8), T_C_F, np.ones(4, f32), np.zeros((1, 1), f32),
-        np.zeros((1, 1, 3), u8), np.zeros((1, 1, 2), f32), 8, n, f32(1.0), f32(0.5), f32(0.1),
-        f32(0.1), f32(1.0), 8, True, z64.copy(), z8.copy(), z8.copy(), np.zeros(1, np.uint64),
+        _tiny_grids(), z64, z64, np.zeros(0, u8), np.zeros((1, 3, 4), f32), np.ones(4, f32),
+        np.zeros((1, 1), f32), np.zeros((1, 1, 3), u8), np.zeros((1, 1, 2), f32), 8, n,
+        f32(1.0), f32(0.5), f32(0.1), f32(0.1), f32(1.0), 8, True, z64.copy(), z8.copy(),
+        z8.copy(), np.zeros(1, np.uint64),
     )  # fmt: skip
+    npk.depth_tiles(np.zeros((1, 1), f32), f32(0.1), f32(10.0), 8, np.zeros((1, 1, 2), f32))
+
+
+def _run_tiny_prior(npk: ModuleType, nsf: ModuleType) -> None:
+    """Compile the prior's read kernels (``map.numba_prior``, ``map.numba_surface``) for the
+    types their callers pass."""
+    f32, u8, n = np.float32, np.uint8, 2
+    pg, z64 = _tiny_grids(), np.zeros(1, np.int64)
     T_W_F = np.eye(4, dtype=f32)[None]
     npk.prior_volumes(
         np.zeros((1, 3), np.int64), 1, 0.5, np.zeros((1, 2), np.int64), np.zeros((1, 3)), T_W_F,
@@ -159,7 +175,6 @@ def _run_tiny_prior(npk: ModuleType, nsf: ModuleType) -> None:
         z64, np.zeros((1, 3), f32), n, pg, True, np.zeros(1, f32), np.zeros((1, 3), f32),
         np.zeros(1, f32),
     )  # fmt: skip
-    npk.depth_tiles(np.zeros((1, 1), f32), f32(0.1), f32(10.0), 8, np.zeros((1, 1, 2), f32))
 
 
 def _tiny_grids() -> tuple[Any, ...]:
