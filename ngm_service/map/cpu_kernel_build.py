@@ -58,13 +58,37 @@ def prepare(background: bool = False) -> ModuleType | None:
             if _STATE.module is None and not _STATE.failed and _STATE.thread is None:
                 # not niced: numba's worker threads start from it and would inherit that
                 name = "ngm-numba-compile"
-                _STATE.thread = threading.Thread(target=prepare, daemon=True, name=name)
+                _STATE.thread = threading.Thread(target=_background, daemon=True, name=name)
                 _STATE.thread.start()
         return _STATE.module
     with _STATE.lock:
         if _STATE.module is None and not _STATE.failed and available():
             _compile()
     return _STATE.module
+
+
+def _background() -> None:
+    """The background compile: in a child process first, then load its cache here.
+
+    numba compiles with the GIL held (LLVM's passes run in C without releasing it), for a
+    minute and more on a 2-core CPU: every other thread of the service (ingest, training,
+    queries) starved meanwhile, and a first start's lockstep acks timed out. The child
+    compiles into the same numba cache; loading it here holds the GIL for a second or two. If
+    the child fails, this process compiles as before."""
+    import subprocess
+    import sys
+
+    t0 = time.perf_counter()
+    code = "from ngm_service.map.cpu_kernel_build import prepare; prepare()"
+    try:
+        subprocess.run(
+            [sys.executable, "-c", code], check=False, timeout=900,
+            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+        )  # fmt: skip
+        logger.info("numba kernels compiled in a child process in %.1f s", time.perf_counter() - t0)
+    except (OSError, subprocess.SubprocessError) as exc:
+        logger.info("compiling the numba kernels here (child process: %s)", exc)
+    prepare()
 
 
 def loading() -> bool:
