@@ -22,7 +22,6 @@ Frames of reference: ``T_W_C`` camera to world (the first frame defines the worl
 
 from __future__ import annotations
 
-import math
 import time
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
@@ -33,10 +32,8 @@ import numpy as np
 from ngm_frontends.slam_graph import Edge
 from ngm_frontends.slam_loops import LoopConfig
 from ngm_frontends.slam_tracking import Tracker, TrackFrame, TrackingConfig
-
-FRONTEND_KEYFRAME_TRANS_M = 0.3
-"""Keyframe distance of the SLAM simulator's front-end (``datasets.slam_sim``)."""
-FRONTEND_KEYFRAME_ROT_DEG = 10.0
+from ngm_service.datasets.se3 import rotation_angle_deg
+from ngm_service.datasets.slam_sim import FRONTEND_KEYFRAME_ROT_DEG, FRONTEND_KEYFRAME_TRANS_M
 
 
 class TrackingLost(RuntimeError):
@@ -132,8 +129,7 @@ class _Keyframe:
 def motion_exceeds(T_K_C: np.ndarray, trans_m: float, rot_deg: float) -> bool:
     """Whether a relative pose moved at least ``trans_m`` or turned ``rot_deg`` (0: off)."""
     moved = trans_m > 0 and float(np.linalg.norm(T_K_C[:3, 3])) >= trans_m
-    c = np.clip((np.trace(T_K_C[:3, :3]) - 1.0) / 2.0, -1.0, 1.0)
-    turned = rot_deg > 0 and math.degrees(math.acos(c)) >= rot_deg
+    turned = rot_deg > 0 and float(rotation_angle_deg(T_K_C[:3, :3])) >= rot_deg
     return bool(moved or turned)
 
 

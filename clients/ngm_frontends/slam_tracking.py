@@ -22,6 +22,8 @@ from typing import Any
 
 import numpy as np
 
+from ngm_service.datasets.se3 import rotation_angle_deg
+
 
 @dataclass(frozen=True)
 class TrackingConfig:
@@ -162,8 +164,7 @@ class Tracker:
     def _jumped(self, T: np.ndarray, guess: np.ndarray) -> bool:
         """Whether a fit moved farther from its guess than ``max_jump_m`` / ``max_jump_deg``."""
         D = np.linalg.inv(guess) @ T
-        c = np.clip((np.trace(D[:3, :3]) - 1.0) / 2.0, -1.0, 1.0)
-        turned = np.degrees(np.arccos(c))
+        turned = float(rotation_angle_deg(D[:3, :3]))
         return bool(
             np.linalg.norm(D[:3, 3]) > self.cfg.max_jump_m or turned > self.cfg.max_jump_deg
         )
