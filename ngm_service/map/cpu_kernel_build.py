@@ -27,7 +27,6 @@ class _State:
         self.failed = False
         self.warned: set[str] = set()
         self.thread: threading.Thread | None = None  # a background load, once started
-        self.fusion = False  # the depth fusion kernels are compiled (they come first)
 
 
 _STATE = _State()
@@ -97,13 +96,6 @@ def loading() -> bool:
     return thread is not None and thread.is_alive()
 
 
-def fusion_ready() -> bool:
-    """Whether the depth fusion kernels (``numba_prior.fuse``, ``depth_tiles``) can run: they
-    compile first, so that keyframes are fused at full speed while the query kernels still
-    compile (the torch fusion is 20-50x slower; a first start's ingest fell behind on it)."""
-    return _STATE.fusion and not _STATE.failed
-
-
 def ready() -> ModuleType | None:
     """The compiled kernel module, or None (not installed, not prepared, or failed)."""
     return _STATE.module
@@ -125,7 +117,6 @@ def _compile() -> None:
         from ngm_service.map import numba_surface as nsf
 
         _run_tiny_fusion(npk)
-        _STATE.fusion = True
         _run_tiny(nk)
         _run_tiny_prior(npk, nsf)
         kernels = (

@@ -20,7 +20,6 @@ from ngm_service.map import cpu_kernel_build as build
 from ngm_service.map.cpu_kernel_build import (  # noqa: F401  (part of this module's API)
     _no_prior,
     available,
-    fusion_ready,
     loading,
     prepare,
     ready,

@@ -43,7 +43,8 @@ def prior_at(u0, u1, u2, f, n, pg, use_color, out):
     ccov, r, g, b = _F32(0.0), _F32(0.0), _F32(0.0), _F32(0.0)
     # the cell's eight corners in one brick (3 points in 4 along each axis): one table read
     one = (i0 & 3) != 3 and (i1 & 3) != 3 and (i2 & 3) != 3
-    e1, l1 = entry(pg, f, i0, i1, i2), local(i0, i1, i2)
+    e1 = entry(pg, f, i0, i1, i2) if one else np.int64(-1)
+    l1 = local(i0, i1, i2)
     if one and e1 == -1:
         return _F32(0.0)  # a brick never observed
     for c in range(8):

@@ -37,7 +37,7 @@ from ngm_service.map.prior_bricks import (
 )
 from ngm_service.map.prior_bricks import TSDF_SCALE as _FREE
 
-TSDF_SCALE = 32767.0
+TSDF_SCALE = float(_FREE)
 """int16 units per unit of s (s = SDF / tau in [-1, 1])."""
 NO_DATA_S = 1.0
 """Prior s where no corner was observed (free space, as outside every field)."""

@@ -130,11 +130,11 @@ def _fuse_numba(
     depth_range_m: tuple[float, float],
 ) -> np.ndarray | None:
     """Per-slot hits and the ``[m, blocks]`` changed blocks of the numba kernel, or None
-    without numba (or while the fusion kernel still compiles in the background: a call now
-    would wait for numba's compiler lock; it compiles first, ``cpu_kernels.fusion_ready``)."""
+    without numba (or while it compiles in the background: a call now would wait for numba's
+    compiler lock, seconds to a minute)."""
     from ngm_service.map import cpu_kernels
 
-    if cpu_kernels.loading() and not cpu_kernels.fusion_ready():
+    if cpu_kernels.loading():
         return None
     try:
         import numba
