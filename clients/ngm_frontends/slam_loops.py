@@ -38,7 +38,10 @@ class LoopConfig:
     candidates: int = 3
     near_m: float = 1.0
     min_inliers: int = 40
-    min_fitness: float = 0.5
+    min_fitness: float = 0.3
+    """The dense fit's share of pixels with a correspondence: a loop seen again from a few
+    tens of cm and 15 degrees away overlaps by 40 % (0.42 measured for the closure of the
+    noisy 4-room apartment, 0.14 cm off ground truth; 0.5 rejected it)."""
     max_rmse_m: float = 0.03
     max_disagreement_m: float = 0.1
 

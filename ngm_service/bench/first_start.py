@@ -103,6 +103,7 @@ def one_start(
         "keyframes": summary.get("keyframes"),
         "stored": after["stored"],
         "stored_s": after["stored_s"],
+        "status_timeouts": after["status_timeouts"],
         "warming_after_replay": after["warming"],
         "exit_code": svc.exit_code,
         "after_bye": svc.after_bye,
@@ -120,16 +121,31 @@ def _summary(path: Path) -> dict[str, Any]:
 def _after_replay(svc: Any, acked: int, full_speed_timeout_s: float) -> dict[str, Any]:
     """Once the replay ended: whether the service still warms, how long until every acked
     keyframe is in its store (``stored``, ``stored_s``: at most 120 s), then the wall-clock time
-    at which status first says not warming (None: not within ``full_speed_timeout_s``)."""
-    from ngm_client import NgmClient, NgmError
+    at which status first says not warming (None: not within ``full_speed_timeout_s``), and
+    how many status requests timed out on the busy worker (``status_timeouts``)."""
+    from ngm_client import NgmClient, NgmError, NgmTimeout
 
     t0 = time.time()
+    busy = [0]
+
+    def status_within(deadline: float) -> Any:
+        # status waits its turn on the engine's worker, which a fresh service shares with
+        # its first compiled steps: on an oversubscribed machine one may time out (TIMEOUT,
+        # measured under a second workload); ask again, and count it
+        while True:
+            try:
+                return ngm.status(timeout_s=30.0)
+            except NgmTimeout:
+                busy[0] += 1
+                if time.time() >= deadline:
+                    raise
+
     with NgmClient.connect(svc.endpoint, connect_timeout_s=30.0) as ngm:
-        status = ngm.status(timeout_s=30.0)
+        status = status_within(t0 + 120.0)
         out = {"warming": status.warming, "full_speed_at": None}
         while status.keyframes < acked and time.time() < t0 + 120.0:
             time.sleep(0.25)
-            status = ngm.status(timeout_s=30.0)
+            status = status_within(t0 + 120.0)
         out.update(stored=status.keyframes, stored_s=round(time.time() - t0, 2))
         deadline = time.time() + full_speed_timeout_s
         while status.warming and time.time() < deadline:
@@ -140,6 +156,7 @@ def _after_replay(svc: Any, acked: int, full_speed_timeout_s: float) -> dict[str
                 continue  # busy for a moment: ask again
         if not status.warming:
             out["full_speed_at"] = time.time()
+    out["status_timeouts"] = busy[0]
     return out
 
 
