@@ -30,6 +30,7 @@ from ngm_service.bench.bench_plots import (  # noqa: E402
 )
 from ngm_service.bench.report_ablation import section_ablation  # noqa: E402
 from ngm_service.bench.report_live import section_live  # noqa: E402
+from ngm_service.bench.report_slam import section_slam  # noqa: E402
 from ngm_service.bench.report_soak import section_soak  # noqa: E402
 from ngm_service.bench.report_tables import (  # noqa: E402
     Record,
@@ -394,6 +395,7 @@ def build_report(results_dir: Path, out_md: Path, img_dir: Path | None = None) -
         *section_ablation(res, img, _IMG, _NOT_RUN),
         *section_quality(res, img),
         *section_loop(res, img),
+        *section_slam(res, _NOT_RUN),
         *section_speed(res, img),
         *section_query(res, img),
         *section_scale(res, img),

@@ -1,13 +1,14 @@
 """Frame-to-keyframe RGB-D odometry for ``ngm-slam``, on Open3D's tensor pipeline.
 
 A frame is tracked against the current keyframe with
-``open3d.t.pipelines.odometry.rgbd_odometry_multi_scale``, first its point-to-plane term,
-then the hybrid photometric + geometric term from there (three pyramid levels each; the
-geometric fit's basin is wider: alone, the hybrid fit slid 2-25 cm on checkered walls from
-guesses 1 degree off, and the noisy 4-room apartment's ATE was 62 cm, now under 1 cm) at a
-reduced resolution (640x480 input tracked at 320x240: about
-4x cheaper, and the map is built from the full-resolution keyframes anyway), starting from a
-constant-velocity guess. The fit is judged by its fitness (the share of pixels with a valid
+``open3d.t.pipelines.odometry.rgbd_odometry_multi_scale``, first a coarse fit with its
+photometric term alone, then the hybrid photometric + geometric term from there (three
+pyramid levels each), at a reduced resolution (640x480 input tracked at 320x240: about 4x
+cheaper, and the map is built from the full-resolution keyframes anyway), starting from a
+constant-velocity guess. The hybrid fit alone has a narrow basin: from guesses 1 degree off
+it slid 2-25 cm in views of one striped or checkered wall, and the noisy 4-room apartment's
+ATE was 62 cm (0.4 cm with the coarse fit first; a point-to-plane coarse fit gave 1.0 cm,
+sliding along the walls it sees). The fit is judged by its fitness (the share of pixels with a valid
 correspondence) and inlier RMSE; a poor fit (or one Open3D gives up on: too few
 correspondences for its 6x6 system) is retried from the identity (a jerk that the velocity
 guess got wrong), then from the pose that ORB features and PnP-RANSAC give
@@ -37,10 +38,11 @@ class TrackingConfig:
         depth_max_m: Depth beyond this is ignored.
         min_fitness: Below this share of pixels with a correspondence the fit is poor.
         max_rmse_m: Above this inlier RMSE (metres) the fit is poor.
-        geometric_iterations: Iterations per pyramid level of the geometric (point-to-plane)
-            fit that runs first (empty: none). Its basin is wider than the hybrid term's,
-            whose photometric part has local minima on repeated texture (a checkered wall
-            pulls a fit that starts 1 degree off to a pose 2-5 cm wrong).
+        coarse_method: Open3D's ``Method`` of the fit that runs first (``Intensity``: the
+            photometric term alone, whose basin is wider than the hybrid term's;
+            ``PointToPlane`` measured worse, see the module docstring).
+        coarse_iterations: Its iterations per pyramid level (empty: no coarse fit; it
+            converges within these on the synthetic scenes, 20/10/5 gave the same poses).
         iterations: Gauss-Newton iterations per pyramid level (Open3D's order) of the
             hybrid fit that refines it.
         depth_outlier_m: Open3D's ``depth_outlier_trunc``: correspondences farther apart are
@@ -54,7 +56,8 @@ class TrackingConfig:
     depth_max_m: float = 6.0
     min_fitness: float = 0.3
     max_rmse_m: float = 0.05
-    geometric_iterations: tuple[int, ...] = (6, 4, 3)
+    coarse_method: str = "Intensity"
+    coarse_iterations: tuple[int, ...] = (10, 6, 4)
     iterations: tuple[int, ...] = (4, 3, 2)
     depth_outlier_m: float = 0.07
     min_pnp_inliers: int = 12
@@ -140,9 +143,10 @@ class Tracker:
         self._o3d = o3d
         od = o3d.t.pipelines.odometry
         self._criteria = [od.OdometryConvergenceCriteria(int(i)) for i in self.cfg.iterations]
-        self._criteria_geo = [
-            od.OdometryConvergenceCriteria(int(i)) for i in self.cfg.geometric_iterations
+        self._criteria_coarse = [
+            od.OdometryConvergenceCriteria(int(i)) for i in self.cfg.coarse_iterations
         ]
+        self._coarse = getattr(od.Method, self.cfg.coarse_method)
         self._params = od.OdometryLossParams(depth_outlier_trunc=self.cfg.depth_outlier_m)
 
     def prepare(self, rgb: np.ndarray, depth_m: np.ndarray, K: np.ndarray) -> TrackFrame:
@@ -182,24 +186,23 @@ class Tracker:
         )
 
     def fit(self, frame: TrackFrame, keyframe: TrackFrame, T_init: np.ndarray) -> Odometry:
-        """One dense fit of ``frame`` to ``keyframe`` from ``T_init`` (``T_K_F``): geometric,
+        """One dense fit of ``frame`` to ``keyframe`` from ``T_init`` (``T_K_F``): coarse,
         then hybrid from there.
 
-        A view of little more than one wall leaves the geometric fit free to slide along it
-        (20-30 cm from a guess 1 mm off, measured on a checkered wall, where the photometric
-        term then locks onto the wrong square). When it moved farther than a jump, the
-        hybrid fit also runs from the guess itself, and the smaller inlier RMSE wins (the
-        slid fits measured 1-3 mm against 0.1 mm)."""
-        method = self._o3d.t.pipelines.odometry.Method
+        A view of little more than one wall leaves a coarse fit free to slide along it (a
+        point-to-plane one went 20-30 cm from a guess 1 mm off on a checkered wall, where
+        the photometric term then locks onto the wrong square). When it moved farther than
+        a jump, the hybrid fit also runs from the guess itself, and the smaller inlier RMSE
+        wins (the slid fits measured 1-3 mm against 0.1 mm)."""
         T_init = np.asarray(T_init, np.float64)
         starts = [T_init]
-        if self._criteria_geo:
+        if self._criteria_coarse:
             try:
-                geo = self._solve(frame, keyframe, T_init, self._criteria_geo, method.PointToPlane)
-                T_geo = geo.transformation.numpy().astype(np.float64)
-                if np.isfinite(T_geo).all():
-                    starts = [T_geo] + ([T_init] if self._jumped(T_geo, T_init) else [])
-            except RuntimeError:  # a single plane in view: the hybrid term alone may hold
+                coarse = self._solve(frame, keyframe, T_init, self._criteria_coarse, self._coarse)
+                T_c = coarse.transformation.numpy().astype(np.float64)
+                if np.isfinite(T_c).all():
+                    starts = [T_c] + ([T_init] if self._jumped(T_c, T_init) else [])
+            except RuntimeError:  # too few correspondences: the hybrid term alone may hold
                 pass
         fits = [self._hybrid(frame, keyframe, T) for T in starts]
         return min(fits, key=lambda o: (not o.ok, o.rmse_m))

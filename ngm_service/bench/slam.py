@@ -6,7 +6,9 @@ alone and streams keyframes, frame poses and graph updates through ``NgmClient``
 ATE RMSE after an SE(3) alignment without scale (``eval.trajectory``, as evo's APE) over every
 tracked frame, before the loop closures (odometry alone) and after them. The mesh, moved by the
 same alignment, is scored against the GT mesh (F1@5cm), beside the same keyframes mapped at
-their ground-truth poses in a second service for the same settle time.
+their ground-truth poses in a second service for the same settle time. Before the service
+starts, the front-end runs once alone over the scene (nothing sent) for its own frame rate
+(``frontend_fps_alone``; ``frontend_fps`` is the rate with the service beside it).
 """
 
 from __future__ import annotations
@@ -33,6 +35,9 @@ def add_slam_parser(sub: Any) -> None:
     p.add_argument("--config", type=Path, default=None, help="extra service settings YAML")
     p.add_argument("--settle-s", type=float, default=10.0, help="training before the mesh")
     p.add_argument("--no-gt-run", action="store_true", help="skip the map at GT poses")
+    p.add_argument(
+        "--no-alone", action="store_true", help="skip the front-end's own pass without a service"
+    )
     p.add_argument("--samples", type=int, default=200_000, help="points of the F1 metric")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--json", action="store_true", help="print the record as one JSON line")
@@ -65,6 +70,7 @@ def run_slam(args: argparse.Namespace) -> dict[str, Any]:
 
     log = _Progress(args.quiet)
     ds = open_dataset(args.scene)
+    alone = None if args.no_alone else _fps_alone(ds, log)
     with ServiceProcess(args.profile, args.config, log, prefix="ngm-slam-") as svc:
         ngm, _ready = svc.connect()
         try:
@@ -88,6 +94,7 @@ def run_slam(args: argparse.Namespace) -> dict[str, Any]:
         "path_m": after.path_m,
         "tracking_stopped": stopped,
         **stats.summary(),
+        "frontend_fps_alone": alone,
     }
     frames = np.arange(len(ds))
     rec["f1_5cm"] = _f1(mesh, after.T_align, ds, frames, args)
@@ -96,6 +103,24 @@ def run_slam(args: argparse.Namespace) -> dict[str, Any]:
         rec["f1_5cm_gt_poses"] = _f1(_gt_map(ds, kf_frames, args, log), np.eye(4), ds, frames, args)
     log(json.dumps({k: rec[k] for k in ("ate_rmse_cm", "f1_5cm", "frontend_fps")}))
     return rec
+
+
+def _fps_alone(ds: Any, log: Any) -> float | None:
+    """Front-end frames per second with no service on the machine (every frame, loop
+    closing on, nothing sent): the issue's "front-end alone" figure; the record's
+    ``frontend_fps`` is the same with the service beside it."""
+    from ngm_frontends.slam import Frontend, SlamConfig, TrackingLost, paced
+
+    log("the front-end alone, no service")
+    front = Frontend(lambda *_: None, lambda *_: None, SlamConfig(), lambda *_: None)
+    try:
+        for frame in paced(ds, None, front.stats):
+            front.process(frame)
+    except TrackingLost:
+        pass
+    finally:
+        front.finish()
+    return front.stats.summary()["frontend_fps"]
 
 
 def _settled_mesh(ngm: Any, settle_s: float, log: Any) -> Any:

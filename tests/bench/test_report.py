@@ -219,10 +219,54 @@ def test_empty_results_say_not_run_yet_and_do_not_crash(tmp_path: Path) -> None:
         "_Not run yet: `ngm-bench ablation --scene SPEC [--poses gt|drift-closed] --json`._" in text
     )
     assert "_Not run yet: `ngm-bench soak --seconds 1800`._" in text
-    assert text.count("Not run yet") == 9
+    assert "_Not run yet: `ngm-bench slam --scene" in text
+    assert text.count("Not run yet") == 10
     assert "no GPU was lent" in text
     assert (tmp_path / "docs" / "benchmarks.md").read_text() == text
     assert not list((tmp_path / "docs" / "img").glob("*.png"))
+
+
+def _slam_record(**change: object) -> dict:
+    """A slam record with the fields ``ngm-bench slam`` writes (values made up)."""
+    rec = {
+        "bench": "slam", "scene": "synthetic:apartment?rooms=4&noise=1", "rate": None,
+        "profile": "cpu", "ate_rmse_cm": 0.4, "ate_rmse_cm_before_closure": 1.0,
+        "ate_pct_path": 0.03, "frames": 300, "frames_tracked": 300, "frames_skipped": 0,
+        "frames_lost": 0, "keyframes": 70, "loop_closures_accepted": 1,
+        "loop_closures_rejected": 20, "loop_closures_pruned": 0, "frontend_fps": 18.0,
+        "f1_5cm": 0.97, "f1_5cm_gt_poses": 0.98,
+    }  # fmt: skip
+    return {**rec, **change}
+
+
+def test_slam_rows_judge_each_bar_of_the_record(tmp_path: Path) -> None:
+    """A record within every bar reads "yes"; each bar missed alone reads "no"."""
+    from ngm_service.bench.report_slam import bar_met
+
+    assert bar_met(_slam_record()) is True
+    for miss in (
+        {"ate_rmse_cm": 3.5, "ate_rmse_cm_before_closure": 9.0},  # over 3 cm
+        {"ate_rmse_cm": 0.6},  # not 2x below before
+        {"loop_closures_accepted": 0},
+        {"f1_5cm": 0.9},  # under 0.95 x 0.98
+        {"frames_lost": 1},
+        {"frontend_fps": 12.0},
+        {"frontend_fps": 9.0, "frontend_fps_alone": 14.0},
+        {"rate": 30, "frames_tracked": 140},  # under half the frames at the rate
+    ):
+        assert bar_met(_slam_record(**miss)) is False, miss
+    assert bar_met(_slam_record(rate=30, frames_tracked=160, frontend_fps=9.0)) is True
+    assert bar_met(_slam_record(frontend_fps=9.0, frontend_fps_alone=16.0)) is True
+    assert bar_met(_slam_record(f1_5cm=None)) is None
+    results = tmp_path / "results"
+    append_result("slam", _slam_record(), results)
+    append_result("slam", _slam_record(rate=30, frames_tracked=140), results)
+    text = _report().build_report(results, tmp_path / "benchmarks.md")
+    section = text.split("## SLAM front-end")[1].split("\n## ")[0]
+    rows = [ln for ln in section.splitlines() if ln.startswith("| `synthetic:")]
+    assert len(rows) == 2
+    assert "1.00 → 0.40" in rows[0] and rows[0].endswith("| yes |")
+    assert "| 30 |" in rows[1] and rows[1].endswith("| no |")
 
 
 def test_full_report_has_tables_provenance_and_plots(tmp_path: Path) -> None:
@@ -231,6 +275,7 @@ def test_full_report_has_tables_provenance_and_plots(tmp_path: Path) -> None:
     newer = {"method": "tsdf", "mode": "quality", "scene": "replica:office0", "device": "cpu"}
     newer |= {"voxel_m": 0.02, "f1_5cm": 0.985, "integrate_ms_per_frame": 8.0, "n_frames": 200}
     append_result("tsdf", newer, results)
+    append_result("slam", _slam_record(), results)
     out = tmp_path / "docs" / "benchmarks.md"
     rep = _report()
     assert rep.main(["--results", str(results), "--out", str(out)]) == 0
