@@ -12,7 +12,7 @@ import pytest
 pytest.importorskip("open3d")
 
 from ngm_frontends.slam import Frontend, SlamConfig, TrackingLost
-from ngm_frontends.slam_tracking import Tracker, reduce
+from ngm_frontends.slam_tracking import Tracker, TrackingConfig, reduce
 from ngm_service.datasets import open_dataset
 from ngm_service.datasets.se3 import rotation_angle_deg
 from ngm_service.eval.trajectory import ate
@@ -77,3 +77,35 @@ def test_frames_that_cannot_be_tracked_are_lost_and_then_stop_the_run() -> None:
         for _ in range(3):
             front.process(blank)
     assert front.stats.lost == 4
+
+
+def test_odometry_on_kinect_noise_frames_of_a_real_sequence(shared) -> None:
+    """Augmented ICL-NUIM living room 1 (Redwood layout, simulated Kinect noise, holes): the
+    last four frames against the first, from the identity, within 1 cm and 0.3 degrees."""
+    ds = open_dataset(f"redwood:{shared('open3d_rgbd_samples', 'redwood_livingroom1_5frames')}")
+    tracker = Tracker()
+    key = tracker.prepare(ds[0].rgb, ds[0].depth_m, K_of(ds[0]))
+    for j in range(1, 5):
+        b = ds[j]
+        odo = tracker.track(tracker.prepare(b.rgb, b.depth_m, K_of(b)), key, np.eye(4))
+        err = np.linalg.inv(np.linalg.inv(ds[0].T_W_C) @ b.T_W_C) @ odo.T_K_F
+        assert odo.ok and np.linalg.norm(err[:3, 3]) < 0.01, (j, err[:3, 3])
+        assert float(rotation_angle_deg(err[:3, :3])) < 0.3, j
+
+
+@pytest.mark.parametrize("coarse", ["Intensity", "PointToPlane"])
+def test_a_view_of_one_checkered_wall_keeps_its_guess(coarse: str) -> None:
+    """Frames 204 -> 211 of the noisy 3-room apartment (seed 1) see little but one checkered
+    wall. From a guess 0.4 mm off the fit must stay within 1 cm: the photometric coarse fit
+    does by itself; a point-to-plane one slides 45 cm along the wall (measured), and then
+    the hybrid fit from the guess must win over the one from the slid pose."""
+    ds = open_dataset("synthetic:apartment?rooms=3&noise=1&seed=1")
+    a, b = ds[204], ds[211]
+    tracker = Tracker(TrackingConfig(coarse_method=coarse))
+    T_A_B = np.linalg.inv(a.T_W_C) @ b.T_W_C
+    guess = T_A_B.copy()
+    guess[:3, 3] += [0.0004, 0.0, 0.0]
+    odo = tracker.fit(tracker.prepare(b.rgb, b.depth_m, K_of(b)),
+                      tracker.prepare(a.rgb, a.depth_m, K_of(a)), guess)  # fmt: skip
+    err = np.linalg.inv(T_A_B) @ odo.T_K_F
+    assert odo.ok and np.linalg.norm(err[:3, 3]) < 0.01, err[:3, 3]
