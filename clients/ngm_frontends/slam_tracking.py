@@ -48,6 +48,11 @@ class TrackingConfig:
         depth_outlier_m: Open3D's ``depth_outlier_trunc``: correspondences farther apart are
             not used.
         min_pnp_inliers: Fewest PnP inliers for the feature fallback to restart from.
+        sure_fitness: A good fit of lower fitness is checked against the other starts too:
+            the second frame of the noisy 3-room apartment, tracked from the identity (no
+            velocity yet) across a 6 degree turn, stopped 6.5 degrees wrong at fitness 0.32
+            and RMSE 11 mm, good enough by the two bounds above, and the whole path was
+            turned by it; from the PnP pose the fit is right (fitness 0.6, RMSE 0.2 mm).
         max_jump_m, max_jump_deg: A fit farther than this from its guess is checked against
             the other starts.
     """
@@ -61,6 +66,7 @@ class TrackingConfig:
     iterations: tuple[int, ...] = (4, 3, 2)
     depth_outlier_m: float = 0.07
     min_pnp_inliers: int = 12
+    sure_fitness: float = 0.5
     max_jump_m: float = 0.05
     max_jump_deg: float = 3.0
 
@@ -158,12 +164,14 @@ class Tracker:
         return TrackFrame(rgbd, color, depth, Kr)
 
     def track(self, frame: TrackFrame, keyframe: TrackFrame, T_K_F_guess: np.ndarray) -> Odometry:
-        """Odometry of ``frame`` against ``keyframe`` from a guess. A poor fit, or one that
-        lands far from the guess (dense odometry can slide to a wrong pose with a good-looking
-        fit, e.g. along the walls of a bare room), is retried from the identity and from the
-        PnP pose of their features; the good fit of lowest RMSE wins."""
+        """Odometry of ``frame`` against ``keyframe`` from a guess. A poor fit, one of low
+        overlap (below ``sure_fitness``), or one that lands far from the guess (dense odometry
+        can slide to a wrong pose with a good-looking fit, e.g. along the walls of a bare
+        room), is retried from the identity and from the PnP pose of their features; the good
+        fit of lowest RMSE wins."""
         first = self.fit(frame, keyframe, T_K_F_guess)
-        if first.ok and not self._jumped(first.T_K_F, T_K_F_guess):
+        sure = first.fitness >= self.cfg.sure_fitness
+        if first.ok and sure and not self._jumped(first.T_K_F, T_K_F_guess):
             return first
         tried = [first]
         if not np.allclose(T_K_F_guess, np.eye(4)):

@@ -109,3 +109,18 @@ def test_a_view_of_one_checkered_wall_keeps_its_guess(coarse: str) -> None:
                       tracker.prepare(a.rgb, a.depth_m, K_of(a)), guess)  # fmt: skip
     err = np.linalg.inv(T_A_B) @ odo.T_K_F
     assert odo.ok and np.linalg.norm(err[:3, 3]) < 0.01, err[:3, 3]
+
+
+def test_a_low_overlap_fit_from_the_identity_is_checked_against_pnp() -> None:
+    """The second frame of the noisy 3-room apartment, from the identity (no velocity yet)
+    across a 6 degree turn: the dense fit stops 6.5 degrees wrong at fitness 0.32, within the
+    bounds of a good fit (measured with ``sure_fitness=0``: it turned the whole path). Below
+    ``sure_fitness`` the PnP start is tried too, and wins."""
+    ds = open_dataset("synthetic:apartment?rooms=3&noise=1")
+    a, b = ds[0], ds[1]
+    tracker = Tracker()
+    odo = tracker.track(tracker.prepare(b.rgb, b.depth_m, K_of(b)),
+                        tracker.prepare(a.rgb, a.depth_m, K_of(a)), np.eye(4))  # fmt: skip
+    err = np.linalg.inv(np.linalg.inv(a.T_W_C) @ b.T_W_C) @ odo.T_K_F
+    assert float(rotation_angle_deg(err[:3, :3])) < 0.3, (odo, err)
+    assert np.linalg.norm(err[:3, 3]) < 0.01, (odo, err)
