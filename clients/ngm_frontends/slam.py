@@ -32,7 +32,7 @@ import numpy as np
 from ngm_frontends.slam_graph import Edge
 from ngm_frontends.slam_loops import LoopConfig
 from ngm_frontends.slam_tracking import Tracker, TrackFrame, TrackingConfig
-from ngm_service.datasets.se3 import rotation_angle_deg
+from ngm_service.datasets.se3 import rotation_angle_deg, so3_exp, so3_log
 from ngm_service.datasets.slam_sim import FRONTEND_KEYFRAME_ROT_DEG, FRONTEND_KEYFRAME_TRANS_M
 
 
@@ -166,6 +166,8 @@ class Frontend:
         self._keyframes: dict[int, _Keyframe] = {}
         # the last tracked frame: its keyframe, pose there, and the motion of the last step
         self._last: tuple[int, np.ndarray, np.ndarray] | None = None
+        # timestamps of the last two tracked frames: the step's duration scales the guess
+        self._stamps: tuple[float | None, float | None] = (None, None)
         self._lost_run = 0
         loops = self.cfg.loops
         self.closer = None if loops is None else LoopCloser(loops, self.cfg.tracking)
@@ -187,7 +189,7 @@ class Frontend:
             self.stats.tracked += 1
             self._new_keyframe(frame, prepared, np.eye(4), None)
             return True
-        found = self._locate(prepared)
+        found = self._locate(prepared, float(frame.timestamp_s))
         self._track_done(t0)
         if found is None:
             self.stats.lost += 1
@@ -204,6 +206,7 @@ class Frontend:
         T_W_C = kf.T_W_C @ odo.T_K_F
         prev = self._last_T_W_C() if self._last is not None else T_W_C
         self._last = (kf.id, odo.T_K_F, np.linalg.inv(prev) @ T_W_C)
+        self._stamps = (self._stamps[1], float(frame.timestamp_s))
         if kf.id == max(self._keyframes) and not self._needs_keyframe(odo):
             self._record(frame, kf.id, odo.T_K_F)
             self._send_pose(frame, T_W_C)
@@ -245,10 +248,22 @@ class Frontend:
     def _track_done(self, t0: float) -> None:
         self.stats.track_s += time.perf_counter() - t0
 
-    def _locate(self, prepared: TrackFrame):
+    def _guess_W(self, stamp_s: float) -> np.ndarray:
+        """Constant velocity: the last step's motion, scaled to the time since the last
+        tracked frame (a frame skipped behind the rate, or lost, makes the gap 2-3 steps:
+        the unscaled step put the guess 10-20 cm and 10 degrees short at 30 Hz)."""
+        if self._last is None:
+            return np.eye(4)
+        step = self._last[2]
+        before, last = self._stamps
+        if before is not None and last is not None and last > before and stamp_s > last:
+            step = scaled_motion(step, (stamp_s - last) / (last - before))
+        return self._last_T_W_C() @ step
+
+    def _locate(self, prepared: TrackFrame, stamp_s: float):
         """(keyframe, odometry) of the first keyframe, newest first, that explains the frame
         (``relocalise_keyframes`` of them), or None."""
-        guess_W = self._last_T_W_C() @ self._last[2] if self._last is not None else np.eye(4)
+        guess_W = self._guess_W(stamp_s)
         newest = sorted(self._keyframes, reverse=True)[: 1 + self.cfg.relocalise_keyframes]
         candidates = [self._keyframes[k] for k in newest]
         for n, kf in enumerate(candidates):
@@ -290,6 +305,16 @@ class Frontend:
         s.frame_ids.append(int(frame.index))
         s.frame_keyframe.append(keyframe_id)
         s.T_K_C.append(np.asarray(T_K_C, np.float64))
+
+
+def scaled_motion(T: np.ndarray, s: float) -> np.ndarray:
+    """The rigid motion ``T`` continued for ``s`` times its duration (rotation angle and
+    translation scaled; ``s`` is clipped to 0..4, beyond which a guess is no better)."""
+    s = float(np.clip(s, 0.0, 4.0))
+    out = np.eye(4)
+    out[:3, :3] = so3_exp(so3_log(T[:3, :3]) * s)
+    out[:3, 3] = T[:3, 3] * s
+    return out
 
 
 def paced(dataset: Any, rate_hz: float | None, stats: SlamStats) -> Iterator[Any]:

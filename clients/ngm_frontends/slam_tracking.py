@@ -167,23 +167,35 @@ class Tracker:
         """Odometry of ``frame`` against ``keyframe`` from a guess. A poor fit, one of low
         overlap (below ``sure_fitness``), or one that lands far from the guess (dense odometry
         can slide to a wrong pose with a good-looking fit, e.g. along the walls of a bare
-        room), is retried from the identity and from the PnP pose of their features; the good
-        fit of lowest RMSE wins."""
+        room), is retried from the PnP pose of their features, and only when that too is
+        unsure, from the identity; the good fit of lowest RMSE wins.
+
+        PnP comes first because it does not depend on the guess: behind the camera's rate,
+        frames 4-5 apart turned 10-20 degrees away from a constant-velocity guess, the
+        identity never helped, and two extra dense fits a frame made the tracker fall
+        further behind (7 fps at 30 Hz, measured)."""
         first = self.fit(frame, keyframe, T_K_F_guess)
-        sure = first.fitness >= self.cfg.sure_fitness
-        if first.ok and sure and not self._jumped(first.T_K_F, T_K_F_guess):
+        if self._sure(first, T_K_F_guess):
             return first
         tried = [first]
-        if not np.allclose(T_K_F_guess, np.eye(4)):
-            tried.append(self.fit(frame, keyframe, np.eye(4)))
         f = self.features
         start, inliers = f.pnp(f.of(keyframe), f.of(frame), frame.K)
         if inliers >= self.cfg.min_pnp_inliers:
             tried.append(self.fit(frame, keyframe, start))
+            if self._sure(tried[-1], start) and tried[-1].rmse_m <= first.rmse_m:
+                return tried[-1]
+        if not np.allclose(T_K_F_guess, np.eye(4)):
+            tried.append(self.fit(frame, keyframe, np.eye(4)))
         good = [o for o in tried if o.ok]
         if good:
             return min(good, key=lambda o: (o.rmse_m, -o.fitness))
         return max(tried, key=lambda o: o.fitness)
+
+    def _sure(self, odo: Odometry, start: np.ndarray) -> bool:
+        """A good fit of enough overlap that stayed near where it started."""
+        return bool(
+            odo.ok and odo.fitness >= self.cfg.sure_fitness and not self._jumped(odo.T_K_F, start)
+        )
 
     def _jumped(self, T: np.ndarray, guess: np.ndarray) -> bool:
         """Whether a fit moved farther from its guess than ``max_jump_m`` / ``max_jump_deg``."""

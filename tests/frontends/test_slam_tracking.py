@@ -124,3 +124,19 @@ def test_a_low_overlap_fit_from_the_identity_is_checked_against_pnp() -> None:
     err = np.linalg.inv(np.linalg.inv(a.T_W_C) @ b.T_W_C) @ odo.T_K_F
     assert float(rotation_angle_deg(err[:3, :3])) < 0.3, (odo, err)
     assert np.linalg.norm(err[:3, 3]) < 0.01, (odo, err)
+
+
+def test_the_velocity_guess_scales_with_the_time_since_the_last_tracked_frame() -> None:
+    """A step of 5 cm and 4 degrees, continued for 2.5 steps (frames skipped behind the
+    rate), is 12.5 cm and 10 degrees about the same axis; 1 step is the step itself."""
+    from ngm_frontends.slam import scaled_motion
+    from ngm_service.datasets.se3 import so3_exp
+
+    step = np.eye(4)
+    step[:3, :3] = so3_exp(np.deg2rad(4.0) * np.array([0.0, 1.0, 0.0]))
+    step[:3, 3] = [0.03, 0.0, 0.04]
+    np.testing.assert_allclose(scaled_motion(step, 1.0), step, atol=1e-12)
+    longer = scaled_motion(step, 2.5)
+    assert np.linalg.norm(longer[:3, 3]) == pytest.approx(0.125)
+    assert float(rotation_angle_deg(longer[:3, :3])) == pytest.approx(10.0)
+    np.testing.assert_allclose(scaled_motion(step, 0.0), np.eye(4), atol=1e-12)
