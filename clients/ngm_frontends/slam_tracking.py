@@ -10,10 +10,10 @@ it slid 2-25 cm in views of one striped or checkered wall, and the noisy 4-room 
 ATE was 62 cm (0.4 cm with the coarse fit first; a point-to-plane coarse fit gave 1.0 cm,
 sliding along the walls it sees). The fit is judged by its fitness (the share of pixels with a valid
 correspondence) and inlier RMSE; a poor fit (or one Open3D gives up on: too few
-correspondences for its 6x6 system) is retried from the identity (a jerk that the velocity
-guess got wrong), then from the pose that ORB features and PnP-RANSAC give
-(``slam_features``: a motion too fast for the dense fit to converge from either), before
-the frame counts as not tracked.
+correspondences for its 6x6 system) is retried from the pose that ORB features and
+PnP-RANSAC give (``slam_features``: a motion too fast for the dense fit to converge from the
+guess), then, when that is unsure too, from the identity (a jerk that the velocity guess got
+wrong), before the frame counts as not tracked.
 
 Frames of reference: ``T_K_F`` maps points of frame F into keyframe K (Open3D's
 ``source_to_target`` with the frame as source), camera axes x right, y down, z forward.

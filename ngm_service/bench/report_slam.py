@@ -16,6 +16,7 @@ from __future__ import annotations
 from collections.abc import Sequence
 from typing import Any
 
+from ngm_service.bench.baselines.plots import _num
 from ngm_service.bench.report_tables import Record, latest_per_config, provenance, table
 
 COMMAND = "ngm-bench slam --scene 'synthetic:apartment?rooms=4&noise=1' [--rate 30] --json"
@@ -32,10 +33,6 @@ _HEADER = (
     "F1@5cm (GT poses)",
     "bar met",
 )
-
-
-def _num(v: Any) -> bool:
-    return isinstance(v, int | float) and not isinstance(v, bool)
 
 
 def bar_met(r: Record) -> bool | None:
