@@ -16,7 +16,12 @@ import numpy as np
 
 from ngm_frontends.slam_graph import Edge, KeyframeGraph
 from ngm_frontends.slam_loops import LoopClosure, LoopConfig, LoopDetector
-from ngm_frontends.slam_tracking import Tracker, TrackFrame, TrackingConfig
+from ngm_frontends.slam_tracking import (
+    Tracker,
+    TrackFrame,
+    TrackingConfig,
+    limit_openmp_threads,
+)
 
 
 class LoopCloser:
@@ -31,7 +36,9 @@ class LoopCloser:
         self.graph = KeyframeGraph()
         self.closures: list[LoopClosure] = []
         self.pruned = 0
-        self._pool = ThreadPoolExecutor(1, thread_name_prefix="ngm-slam-loops")
+        self._pool = ThreadPoolExecutor(  # its fits run there
+            1, "ngm-slam-loops", initializer=limit_openmp_threads, initargs=(tracking.threads,)
+        )
         self._pending: list[Future] = []
 
     @property

@@ -35,6 +35,11 @@ class TrackingConfig:
 
     Attributes:
         max_width: Frames are reduced by an integer factor to at most this width.
+        threads: OpenMP threads of Open3D's fits in each thread that tracks
+            (``limit_openmp_threads``; 0: Open3D's default, one per core). Beside a service
+            on the same two cores one thread tracked 16.6 frames/s and two 2.7 (a parallel
+            region waits for its slowest thread, the one sharing a core); alone, two are
+            faster (38 against 27.5 frames/s).
         depth_max_m: Depth beyond this is ignored.
         min_fitness: Below this share of pixels with a correspondence the fit is poor.
         max_rmse_m: Above this inlier RMSE (metres) the fit is poor.
@@ -58,6 +63,7 @@ class TrackingConfig:
     """
 
     max_width: int = 320
+    threads: int = 1
     depth_max_m: float = 6.0
     min_fitness: float = 0.3
     max_rmse_m: float = 0.05
@@ -118,7 +124,7 @@ def reduce(
     if f == 1:
         return rgb.astype(np.float32) / 255.0, depth_m.astype(np.float32), K.astype(np.float64)
     h, w = H // f, W // f
-    color = rgb[: h * f, : w * f].reshape(h, f, w, f, 3).astype(np.float32).mean(axis=(1, 3))
+    color = _block_means(np.ascontiguousarray(rgb[: h * f, : w * f], np.float32), f)
     depth = np.ascontiguousarray(depth_m[f // 2 : h * f : f, f // 2 : w * f : f], np.float32)
     Kr = K.astype(np.float64).copy()
     Kr[0, 0], Kr[1, 1] = K[0, 0] / f, K[1, 1] / f
@@ -126,6 +132,58 @@ def reduce(
     # pixel f // 2 of each block, a shift of at most half a full-res pixel (ignored)
     Kr[0, 2], Kr[1, 2] = (K[0, 2] + 0.5) / f - 0.5, (K[1, 2] + 0.5) / f - 0.5
     return np.ascontiguousarray(color / 255.0, np.float32), depth, Kr
+
+
+def _block_means(image: np.ndarray, f: int) -> np.ndarray:
+    """float32 ``[H / f, W / f, 3]`` means of the ``f`` x ``f`` blocks of ``image`` (OpenCV's
+    area resize is exactly that for an integer factor, ~0.3 ms at 640x480 against 8 ms for
+    numpy's mean over a reshaped view)."""
+    h, w = image.shape[0] // f, image.shape[1] // f
+    try:
+        import cv2
+    except ImportError:
+        return image.reshape(h, f, w, f, 3).mean(axis=(1, 3))
+    return cv2.resize(image, (w, h), interpolation=cv2.INTER_AREA)
+
+
+def limit_openmp_threads(threads: int) -> bool:
+    """Make Open3D's parallel regions started from the calling thread use ``threads``
+    threads (0: leave the default); False where ``libgomp`` is not found.
+
+    Open3D sizes a region by the thread's OpenMP setting only while ``OMP_NUM_THREADS`` is
+    set, else by the physical cores whatever the setting: the variable is set where missing,
+    to OpenMP's default as this thread had it, which changes nothing else in the process
+    (a service a benchmark starts gets the variable as it was, ``ngm-bench slam``)."""
+    if threads <= 0:
+        return False
+    import ctypes
+    import os
+
+    try:
+        gomp = ctypes.CDLL("libgomp.so.1")
+        os.environ.setdefault("OMP_NUM_THREADS", str(int(gomp.omp_get_max_threads())))
+        gomp.omp_set_num_threads(int(threads))
+    except (OSError, AttributeError):
+        return False
+    return True
+
+
+def set_process_openmp_threads(threads: int) -> str | None:
+    """Give this process ``threads`` OpenMP threads by default (``OMP_NUM_THREADS``) unless
+    the variable is set already; returns the value it had (None: unset) for the child
+    processes that must not inherit it (a service started beside the front-end).
+
+    Call it first thing in a front-end's process: OpenMP reads the variable once, when it
+    loads (with torch, numba or Open3D), and ``limit_openmp_threads`` alone reaches only the
+    threads that call it (beside a service, Open3D's own worker threads kept two: 5.7
+    frames/s tracked at 30 Hz, against 16.5 with the variable set at start, measured).
+    """
+    import os
+
+    before = os.environ.get("OMP_NUM_THREADS")
+    if threads > 0 and before is None:
+        os.environ["OMP_NUM_THREADS"] = str(int(threads))
+    return before
 
 
 class Tracker:
@@ -145,6 +203,7 @@ class Tracker:
         from ngm_frontends.slam_features import FeatureTools
 
         self.cfg = cfg or TrackingConfig()
+        limit_openmp_threads(self.cfg.threads)  # the thread that builds a tracker tracks
         self.features = FeatureTools()
         self._o3d = o3d
         od = o3d.t.pipelines.odometry
