@@ -71,6 +71,9 @@ class SlamStats:
         loops_accepted, loops_rejected, loops_pruned: Verified closures, rejected
             candidates, and accepted closures the graph optimisation then dropped.
         graph_updates: Graph updates sent.
+        sent, send_s, send_blocked_s: Keyframes and graph updates sent, the time their
+            sending took (beside tracking, ``slam_sender``), and the time tracking waited
+            for room in the sender's queue.
     """
 
     frames: int = 0
@@ -92,6 +95,9 @@ class SlamStats:
     loops_rejected: int = 0
     loops_pruned: int = 0
     graph_updates: int = 0
+    sent: int = 0
+    send_s: float = 0.0
+    send_blocked_s: float = 0.0
 
     def trajectory_W_C(self, odometry_only: bool = False) -> np.ndarray:
         """float64 ``[N, 4, 4]`` pose of every tracked frame, through its keyframe's pose as
@@ -114,6 +120,8 @@ class SlamStats:
             "loop_closures_rejected": self.loops_rejected,
             "loop_closures_pruned": self.loops_pruned,
             "graph_updates": self.graph_updates,
+            "send_s": self.send_s,
+            "send_blocked_s": self.send_blocked_s,
             "wall_s": self.wall_s,
             "frontend_fps": (self.tracked + self.lost) / self.track_s if self.track_s else None,
         }
@@ -317,15 +325,33 @@ def scaled_motion(T: np.ndarray, s: float) -> np.ndarray:
     return out
 
 
-def paced(dataset: Any, rate_hz: float | None, stats: SlamStats) -> Iterator[Any]:
+CAMERA_BUFFER_BYTES = 1 << 30
+"""Frames ``paced`` loads before a rated run starts (a camera delivers frames ready to use;
+rendering a synthetic 640x480 frame takes ~40 ms, beyond the 33 ms between frames at 30 Hz,
+and decoding a recording's PNGs 5-15 ms, so a front-end that loads as it goes measures the
+loader: 6 % of the frames were tracked at 30 Hz that way, 94 % preloaded, the same machine)."""
+
+
+def paced(
+    dataset: Any,
+    rate_hz: float | None,
+    stats: SlamStats,
+    buffer_bytes: int = CAMERA_BUFFER_BYTES,
+    note: Callable[[str], None] | None = None,
+) -> Iterator[Any]:
     """The frames of ``dataset``, as a camera at ``rate_hz`` delivers them: a frame whose
     successor is already due when the consumer asks is skipped (counted in ``stats``).
-    Without a rate, every frame in order."""
+    Without a rate, every frame in order, each loaded when asked for.
+
+    With a rate, the first frames (up to ``buffer_bytes`` of images) are loaded before the
+    clock starts, the rest by a thread of their own meanwhile (as a camera driver would, it
+    takes a share of the CPU); ``note`` is told of the loading."""
     n = len(dataset)
     stats.frames = n
     if not rate_hz:
         yield from (dataset[i] for i in range(n))
         return
+    frames = _CameraFrames(dataset, buffer_bytes, note)
     t0 = time.perf_counter()
     i = 0
     while i < n:
@@ -335,5 +361,37 @@ def paced(dataset: Any, rate_hz: float | None, stats: SlamStats) -> Iterator[Any
             i = min(due, n - 1)
         else:
             time.sleep(max(0.0, (i / rate_hz) - (time.perf_counter() - t0)))
-        yield dataset[i]
+        yield frames.get(i)
         i += 1
+
+
+class _CameraFrames:
+    """Frames by index, ascending: the first ones held in memory, the rest read ahead."""
+
+    def __init__(self, dataset: Any, buffer_bytes: int, note: Callable[[str], None] | None):
+        from ngm_frontends.read_ahead import ReadAhead
+
+        n = len(dataset)
+        t0 = time.perf_counter()
+        first = dataset[0]
+        per = max(1, int(np.asarray(first.rgb).nbytes + np.asarray(first.depth_m).nbytes))
+        held = int(np.clip(buffer_bytes // per, 1, n))
+        if note is not None:
+            mib = held * per / 2**20
+            note(f"loading {held} of {n} frames before the camera starts ({mib:.0f} MiB)")
+        self._held = [first] + [dataset[i] for i in range(1, held)]
+        self._rest = iter(ReadAhead((dataset[i] for i in range(held, n)), depth=8))
+        self._next_rest = held
+        if note is not None:
+            note(f"{held} frames loaded in {time.perf_counter() - t0:.1f} s")
+
+    def get(self, i: int) -> Any:
+        """Frame ``i`` (not below one asked for before)."""
+        if i < len(self._held):
+            frame = self._held[i]
+            self._held[i] = None  # delivered: its memory goes back
+            return frame
+        while True:
+            frame, self._next_rest = next(self._rest), self._next_rest + 1
+            if self._next_rest > i:
+                return frame

@@ -17,21 +17,32 @@ import time
 from collections.abc import Sequence
 from typing import Any
 
+import numpy as np
+
 from ngm_client import NgmClient, NgmError, warming_note
 from ngm_frontends.slam import Frontend, SlamConfig, SlamStats, TrackingLost, paced
+from ngm_frontends.slam_sender import OrderedSender
+from ngm_frontends.slam_tracking import TrackingConfig, set_process_openmp_threads
 
 
 def run(client: NgmClient, dataset: Any, cfg: SlamConfig, rate_hz: float | None,
         progress: bool = True) -> tuple[SlamStats, str | None]:  # fmt: skip
     """Track ``dataset`` and send its keyframes and poses through ``client``; returns the
-    statistics and, where tracking was lost for good, why."""
+    statistics and, where tracking was lost for good, why. Keyframes and graph updates leave
+    in order from a thread of their own (``slam_sender``): tracking does not wait for their
+    acks."""
     from tqdm import tqdm
 
-    def send_keyframe(kid: int, frame: Any, T_W_C: Any) -> None:
+    sender = OrderedSender()
+
+    def add_keyframe(kid: int, frame: Any, T_W_C: Any) -> None:
         client.add_keyframe(
             kid, frame.rgb, frame.depth_m, frame.intrinsics, T_W_C,
             timestamp_s=float(frame.timestamp_s),
         )  # fmt: skip
+
+    def send_keyframe(kid: int, frame: Any, T_W_C: Any) -> None:
+        sender.submit(add_keyframe, kid, frame, np.array(T_W_C, np.float64))
 
     def send_pose(frame: Any, T_W_C: Any) -> None:
         client.send_frame_pose(
@@ -39,7 +50,7 @@ def run(client: NgmClient, dataset: Any, cfg: SlamConfig, rate_hz: float | None,
         )
 
     def send_graph(seq: int, poses_W_C: dict, edges: list) -> None:
-        client.update_graph(seq, poses_W_C, edges=edges)
+        sender.submit(lambda: client.update_graph(seq, poses_W_C, edges=edges))
 
     front = Frontend(send_keyframe, send_pose, cfg, send_graph)
     t0 = time.perf_counter()
@@ -48,7 +59,8 @@ def run(client: NgmClient, dataset: Any, cfg: SlamConfig, rate_hz: float | None,
                desc="slam", dynamic_ncols=True)  # fmt: skip
     with bar:
         try:
-            for frame in paced(dataset, rate_hz, front.stats):
+            note = (lambda msg: tqdm.write(msg, file=sys.stderr)) if progress else None
+            for frame in paced(dataset, rate_hz, front.stats, note=note):
                 front.process(frame)
                 bar.n = int(frame.index) + 1
                 s = front.stats
@@ -58,8 +70,15 @@ def run(client: NgmClient, dataset: Any, cfg: SlamConfig, rate_hz: float | None,
             stopped = str(exc)
         finally:
             front.finish()
-    front.stats.wall_s = time.perf_counter() - t0
-    return front.stats, stopped
+            sender.close(timeout_s=_SEND_DRAIN_S)
+    s = front.stats
+    s.wall_s = time.perf_counter() - t0
+    s.sent, s.send_s, s.send_blocked_s = sender.sent, sender.send_s, sender.blocked_s
+    return s, stopped
+
+
+_SEND_DRAIN_S = 600.0
+"""How long the end of a run waits for the keyframes still queued to be stored."""
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -90,6 +109,7 @@ def _parser() -> argparse.ArgumentParser:
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``ngm-slam`` console script."""
+    set_process_openmp_threads(TrackingConfig().threads)  # before anything loads OpenMP
     from ngm_service.datasets import open_dataset
     from ngm_service.eval.trajectory import write_tum
 

@@ -62,6 +62,11 @@ def main(args: argparse.Namespace) -> int:
 
 def run_slam(args: argparse.Namespace) -> dict[str, Any]:
     """The benchmark of the module docstring; returns the record."""
+    from ngm_frontends.slam_tracking import TrackingConfig, set_process_openmp_threads
+
+    # the front-end's OpenMP threads, set before anything loads OpenMP; the services it
+    # starts get the variable as it was
+    service_env = {"OMP_NUM_THREADS": set_process_openmp_threads(TrackingConfig().threads)}
     from ngm_frontends.slam import SlamConfig
     from ngm_frontends.slam_cli import run
     from ngm_service.datasets import open_dataset
@@ -71,7 +76,7 @@ def run_slam(args: argparse.Namespace) -> dict[str, Any]:
     log = _Progress(args.quiet)
     ds = open_dataset(args.scene)
     alone = None if args.no_alone else _fps_alone(ds, log)
-    with ServiceProcess(args.profile, args.config, log, prefix="ngm-slam-") as svc:
+    with ServiceProcess(args.profile, args.config, log, prefix="ngm-slam-", env=service_env) as svc:
         ngm, _ready = svc.connect()
         try:
             log(f"{args.scene}: tracking {len(ds)} frames")
@@ -100,7 +105,9 @@ def run_slam(args: argparse.Namespace) -> dict[str, Any]:
     rec["f1_5cm"] = _f1(mesh, after.T_align, ds, frames, args)
     if not args.no_gt_run:
         kf_frames = [stats.keyframe_frame[k] for k in sorted(stats.keyframe_frame)]
-        rec["f1_5cm_gt_poses"] = _f1(_gt_map(ds, kf_frames, args, log), np.eye(4), ds, frames, args)
+        rec["f1_5cm_gt_poses"] = _f1(
+            _gt_map(ds, kf_frames, args, log, service_env), np.eye(4), ds, frames, args
+        )
     log(json.dumps({k: rec[k] for k in ("ate_rmse_cm", "f1_5cm", "frontend_fps")}))
     return rec
 
@@ -131,11 +138,13 @@ def _settled_mesh(ngm: Any, settle_s: float, log: Any) -> Any:
     return mesh
 
 
-def _gt_map(ds: Any, frames: list[int], args: argparse.Namespace, log: Any) -> Any:
+def _gt_map(
+    ds: Any, frames: list[int], args: argparse.Namespace, log: Any, env: dict[str, str | None]
+) -> Any:
     """The same keyframes at their ground-truth poses, mapped for the same settle time."""
     from ngm_service.transport.service_process import ServiceProcess
 
-    with ServiceProcess(args.profile, args.config, log, prefix="ngm-slam-gt-") as svc:
+    with ServiceProcess(args.profile, args.config, log, prefix="ngm-slam-gt-", env=env) as svc:
         ngm, _ready = svc.connect()
         try:
             log(f"the {len(frames)} keyframes at ground-truth poses")
