@@ -70,7 +70,8 @@ class SlamStats:
         keyframe_frame: The frame index of every keyframe.
         loops_accepted, loops_rejected, loops_pruned: Verified closures, rejected
             candidates, and accepted closures the graph optimisation then dropped.
-        graph_updates: Graph updates sent.
+        graph_updates: Graph updates sent; skip_edges: edges between keyframes 2-3 apart
+            (``slam_closing``).
         sent, send_s, send_blocked_s: Keyframes and graph updates sent, the time their
             sending took (beside tracking, ``slam_sender``), and the time tracking waited
             for room in the sender's queue.
@@ -95,6 +96,7 @@ class SlamStats:
     loops_rejected: int = 0
     loops_pruned: int = 0
     graph_updates: int = 0
+    skip_edges: int = 0
     sent: int = 0
     send_s: float = 0.0
     send_blocked_s: float = 0.0
@@ -120,6 +122,7 @@ class SlamStats:
             "loop_closures_rejected": self.loops_rejected,
             "loop_closures_pruned": self.loops_pruned,
             "graph_updates": self.graph_updates,
+            "skip_edges": self.skip_edges,
             "send_s": self.send_s,
             "send_blocked_s": self.send_blocked_s,
             "wall_s": self.wall_s,
@@ -239,6 +242,7 @@ class Frontend:
         s, c = self.stats, self.closer
         if c is not None:
             s.loops_accepted, s.loops_rejected, s.loops_pruned = c.accepted, c.rejected, c.pruned
+            s.skip_edges = c.skips
         if not poses:
             return
         moved = {
@@ -249,7 +253,7 @@ class Frontend:
             self._keyframes[k].T_W_C = T
             s.keyframe_T_W_C[k] = T
         if moved and self._send_graph is not None:
-            edges = [(e.source, e.target, "loop" if e.loop else "odometry") for e in c.graph.edges]
+            edges = [(e.source, e.target, e.kind) for e in c.graph.edges]
             s.graph_updates += 1
             self._send_graph(s.graph_updates, moved, edges)
 

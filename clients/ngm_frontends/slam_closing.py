@@ -31,11 +31,15 @@ class LoopCloser:
         cfg: Loop-closure settings; tracking: settings of the verifying tracker.
     """
 
-    def __init__(self, cfg: LoopConfig, tracking: TrackingConfig):
+    def __init__(
+        self, cfg: LoopConfig, tracking: TrackingConfig, skip_back: tuple[int, ...] = (2, 3)
+    ):
         self.detector = LoopDetector(Tracker(tracking), cfg)
         self.graph = KeyframeGraph()
         self.closures: list[LoopClosure] = []
         self.pruned = 0
+        self.skips = 0  # skip edges added (``_skip_edges``)
+        self.skip_back = skip_back
         self._pool = ThreadPoolExecutor(  # its fits run there
             1, "ngm-slam-loops", initializer=limit_openmp_threads, initargs=(tracking.threads,)
         )
@@ -59,7 +63,9 @@ class LoopCloser:
         poses = dict(self.graph.poses_W_C)
         self._pending.append(self._pool.submit(self._detect, keyframe_id, frame, poses))
 
-    def _detect(self, keyframe_id: int, frame: TrackFrame, poses: dict) -> list[LoopClosure]:
+    def _detect(
+        self, keyframe_id: int, frame: TrackFrame, poses: dict
+    ) -> tuple[list[LoopClosure], list[Edge]]:
         d = self.detector
         d.add(keyframe_id, frame)
         out = []
@@ -68,6 +74,24 @@ class LoopCloser:
             out.append(r)
             if r.accepted:
                 break
+        return out, self._skip_edges(keyframe_id, frame, poses)
+
+    def _skip_edges(self, new: int, frame: TrackFrame, poses: dict) -> list[Edge]:
+        """Edges from the new keyframe to the keyframes ``skip_edges`` before it, where a
+        dense fit from the current estimate is sure: a second measurement of each stretch of
+        the path, so that the optimisation after a closure can tell an odometry edge that
+        was off (one early rotation error of 0.5-0.7 degrees was spread over the whole loop)
+        from the rest."""
+        d, out = self.detector, []
+        for back in self.skip_back:
+            old = new - back
+            if old not in d.frames or old not in poses:
+                continue
+            start = np.linalg.inv(poses[old]) @ poses[new]
+            odo = d.tracker.fit(frame, d.frames[old], start)
+            if d.tracker.sure(odo, start):
+                info = d.tracker.information(frame, d.frames[old], odo.T_K_F)
+                out.append(Edge(new, old, odo.T_K_F, info, skip=True))
         return out
 
     def poll(self, wait: bool = False) -> dict[int, np.ndarray] | None:
@@ -77,7 +101,10 @@ class LoopCloser:
         self._pending = [f for f in self._pending if f not in done]
         hit = False
         for f in done:
-            for c in f.result():
+            closures, skips = f.result()
+            self.graph.edges.extend(skips)
+            self.skips += len(skips)
+            for c in closures:
                 self.closures.append(c)
                 if c.accepted:
                     self.graph.edges.append(self._loop_edge(c))

@@ -23,6 +23,14 @@ class Edge:
     T_t_s: np.ndarray
     information: np.ndarray
     loop: bool = False
+    skip: bool = False
+    """A second measurement between keyframes a few apart (``slam_closing``), certain as
+    odometry; ``covisibility`` on the wire."""
+
+    @property
+    def kind(self) -> str:
+        """The edge's kind on the wire (``update_graph``)."""
+        return "loop" if self.loop else "covisibility" if self.skip else "odometry"
 
 
 @dataclass

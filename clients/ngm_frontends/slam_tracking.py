@@ -234,14 +234,14 @@ class Tracker:
         identity never helped, and two extra dense fits a frame made the tracker fall
         further behind (7 fps at 30 Hz, measured)."""
         first = self.fit(frame, keyframe, T_K_F_guess)
-        if self._sure(first, T_K_F_guess):
+        if self.sure(first, T_K_F_guess):
             return first
         tried = [first]
         f = self.features
         start, inliers = f.pnp(f.of(keyframe), f.of(frame), frame.K)
         if inliers >= self.cfg.min_pnp_inliers:
             tried.append(self.fit(frame, keyframe, start))
-            if self._sure(tried[-1], start) and tried[-1].rmse_m <= first.rmse_m:
+            if self.sure(tried[-1], start) and tried[-1].rmse_m <= first.rmse_m:
                 return tried[-1]
         if not np.allclose(T_K_F_guess, np.eye(4)):
             tried.append(self.fit(frame, keyframe, np.eye(4)))
@@ -250,7 +250,7 @@ class Tracker:
             return min(good, key=lambda o: (o.rmse_m, -o.fitness))
         return max(tried, key=lambda o: o.fitness)
 
-    def _sure(self, odo: Odometry, start: np.ndarray) -> bool:
+    def sure(self, odo: Odometry, start: np.ndarray) -> bool:
         """A good fit of enough overlap that stayed near where it started."""
         return bool(
             odo.ok and odo.fitness >= self.cfg.sure_fitness and not self._jumped(odo.T_K_F, start)

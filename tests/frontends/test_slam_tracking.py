@@ -66,6 +66,23 @@ def test_a_short_sequence_tracks_close_to_ground_truth() -> None:
     assert r.rmse_m < 0.03, r
 
 
+def test_keyframes_a_few_apart_get_skip_edges_that_match_ground_truth() -> None:
+    ds = open_dataset(f"{SPEC}&noise=1")
+    front = Frontend(lambda *a: None, lambda *a: None)
+    for i in range(60):
+        front.process(ds[i])
+    front.finish()
+    s, edges = front.stats, front.closer.graph.edges
+    skips = [e for e in edges if e.skip]
+    assert skips and front.closer.skips == len(skips)
+    assert all(e.kind == "covisibility" and e.source - e.target in (2, 3) for e in skips)
+    for e in skips:
+        T_W_s = ds[s.keyframe_frame[e.source]].T_W_C
+        T_W_t = ds[s.keyframe_frame[e.target]].T_W_C
+        err = np.linalg.inv(np.linalg.inv(T_W_t) @ T_W_s) @ e.T_t_s
+        assert np.linalg.norm(err[:3, 3]) < 0.02 and rotation_angle_deg(err[:3, :3]) < 1.0
+
+
 def test_frames_that_cannot_be_tracked_are_lost_and_then_stop_the_run() -> None:
     ds = open_dataset(SPEC)
     front = Frontend(lambda *a: None, lambda *a: None, SlamConfig(max_lost=3))
