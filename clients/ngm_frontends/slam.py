@@ -333,7 +333,8 @@ CAMERA_BUFFER_BYTES = 1 << 30
 """Frames ``paced`` loads before a rated run starts (a camera delivers frames ready to use;
 rendering a synthetic 640x480 frame takes ~40 ms, beyond the 33 ms between frames at 30 Hz,
 and decoding a recording's PNGs 5-15 ms, so a front-end that loads as it goes measures the
-loader: 6 % of the frames were tracked at 30 Hz that way, 94 % preloaded, the same machine)."""
+loader: beside the service 6 % of the frames were tracked at 30 Hz that way; preloaded,
+alone, 94 %)."""
 
 
 def paced(
@@ -383,9 +384,9 @@ class _CameraFrames:
         if note is not None:
             mib = held * per / 2**20
             note(f"loading {held} of {n} frames before the camera starts ({mib:.0f} MiB)")
-        self._held = [first] + [dataset[i] for i in range(1, held)]
-        self._rest = iter(ReadAhead((dataset[i] for i in range(held, n)), depth=8))
-        self._next_rest = held
+        self._held: list[Any] = [first] + [dataset[i] for i in range(1, held)]
+        self._rest = iter(ReadAhead((dataset[i] for i in range(held, n)), depth=8).start())
+        self._next_rest, self._freed = held, 0
         if note is not None:
             note(f"{held} frames loaded in {time.perf_counter() - t0:.1f} s")
 
@@ -393,7 +394,9 @@ class _CameraFrames:
         """Frame ``i`` (not below one asked for before)."""
         if i < len(self._held):
             frame = self._held[i]
-            self._held[i] = None  # delivered: its memory goes back
+            for j in range(self._freed, i + 1):  # delivered or skipped: its memory goes back
+                self._held[j] = None
+            self._freed = i + 1
             return frame
         while True:
             frame, self._next_rest = next(self._rest), self._next_rest + 1

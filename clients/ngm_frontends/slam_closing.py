@@ -2,7 +2,9 @@
 
 Each new keyframe is handed to one worker thread (``slam_loops.LoopDetector``: ORB features,
 candidates, PnP + dense verification, with its own tracker), so tracking keeps the sensor
-rate while a closure is verified. The tracking thread collects finished detections at its
+rate while a closure is verified; there, too, the new keyframe is fitted to the keyframes 2
+and 3 before it, and each sure fit becomes a *skip edge* (covisibility) of the graph: a second
+measurement of each stretch of the path. The tracking thread collects finished detections at its
 next frame (:meth:`LoopCloser.poll`): an accepted closure becomes an uncertain loop edge, the
 graph is optimised (``slam_graph``) and the new keyframe poses come back for the front-end to
 apply and to send as one graph update.
@@ -77,7 +79,7 @@ class LoopCloser:
         return out, self._skip_edges(keyframe_id, frame, poses)
 
     def _skip_edges(self, new: int, frame: TrackFrame, poses: dict) -> list[Edge]:
-        """Edges from the new keyframe to the keyframes ``skip_edges`` before it, where a
+        """Edges from the new keyframe to the keyframes ``skip_back`` before it, where a
         dense fit from the current estimate is sure: a second measurement of each stretch of
         the path, so that the optimisation after a closure can tell an odometry edge that
         was off (one early rotation error of 0.5-0.7 degrees was spread over the whole loop)
