@@ -72,9 +72,9 @@ class SlamStats:
             candidates, and accepted closures the graph optimisation then dropped.
         graph_updates: Graph updates sent; skip_edges: edges between keyframes 2-3 apart
             (``slam_closing``).
-        sent, send_s, send_blocked_s: Keyframes and graph updates sent, the time their
-            sending took (beside tracking, ``slam_sender``), and the time tracking waited
-            for room in the sender's queue.
+        send_s, send_blocked_s: The time sending keyframes and graph updates took (beside
+            tracking, ``slam_sender``), and the time tracking waited for room in the
+            sender's queue.
     """
 
     frames: int = 0
@@ -97,7 +97,6 @@ class SlamStats:
     loops_pruned: int = 0
     graph_updates: int = 0
     skip_edges: int = 0
-    sent: int = 0
     send_s: float = 0.0
     send_blocked_s: float = 0.0
 

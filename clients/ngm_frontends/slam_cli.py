@@ -73,7 +73,7 @@ def run(client: NgmClient, dataset: Any, cfg: SlamConfig, rate_hz: float | None,
             sender.close(timeout_s=_SEND_DRAIN_S)
     s = front.stats
     s.wall_s = time.perf_counter() - t0
-    s.sent, s.send_s, s.send_blocked_s = sender.sent, sender.send_s, sender.blocked_s
+    s.send_s, s.send_blocked_s = sender.send_s, sender.blocked_s
     return s, stopped
 
 
